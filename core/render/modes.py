@@ -115,6 +115,30 @@ def _cos_view(g, view):
     return c, mag
 
 
+def _scale_channels(x, w, channels: int | None = None):
+    """``x[..., :channels] *= w[..., None]`` in place, one channel at a time.
+
+    numpy broadcasts over a short trailing axis through an inner loop of that length, which
+    costs several times more than one strided pass per channel.
+    """
+    for c in range(x.shape[-1] if channels is None else channels):
+        ch = x[..., c]
+        ch *= w
+
+
+_ROW16 = np.dtype((np.void, 16))
+
+
+def _put_rows(flat, sel, rows):
+    """``flat[sel] = rows`` for (n, 4) float32 rows: as 16-byte items when both are C-contiguous
+    (row-wise fancy assignment is several times slower)."""
+    if (flat.dtype == np.float32 and rows.dtype == np.float32 and flat.ndim == 2 and flat.shape[1] == 4
+            and flat.flags.c_contiguous and rows.flags.c_contiguous):
+        flat.view(_ROW16).reshape(-1)[sel] = rows.view(_ROW16).reshape(-1)
+    else:
+        flat[sel] = rows
+
+
 def shade_blinn_phong(rgb, grad, view, params: ShadingParams):
     """Shaded colour ``rgb * (ka + kd |n.l|) + ks |n.h|**p`` with a headlight (l = h = view).
 
@@ -125,11 +149,14 @@ def shade_blinn_phong(rgb, grad, view, params: ShadingParams):
     ndl, _ = _cos_view(np.asarray(grad, dtype=np.float32), view)
     diff = ndl * np.float32(params.diffuse)
     diff += np.float32(params.ambient)
-    out = rgb * diff[:, None]
+    out = np.array(rgb, dtype=np.float32, copy=True, order="C")
+    _scale_channels(out, diff)
     if params.specular > 0:
         spec = _ipow(ndl, params.specular_power)
         spec *= np.float32(params.specular)
-        out += spec[:, None]
+        for c in range(out.shape[-1]):
+            ch = out[..., c]
+            ch += spec
     return out
 
 
@@ -426,7 +453,8 @@ class Composite(Mode):
         if cls.any_opaque:
             a[cls.opaque.take(idx, mode="clip") & (np.asarray(length) > 0)] = 1.0
         out = np.empty(v.shape + (4,), np.float32)
-        out[..., :3] = cls.rgb.take(idx, axis=0, mode="clip") * a[..., None]
+        out[..., :3] = cls.rgb.take(idx, axis=0, mode="clip")
+        _scale_channels(out, a, 3)
         out[..., 3] = a
         return out
 
@@ -446,10 +474,10 @@ class Composite(Mode):
             a_new = -np.expm1(logt * r)
             with np.errstate(invalid="ignore", divide="ignore"):
                 ratio = np.where(s[..., 3] > 1e-12, a_new / np.maximum(s[..., 3], 1e-30), r).astype(np.float32)
-            s[..., :3] *= ratio[..., None]
+            _scale_channels(s, ratio, 3)
             s[..., 3] = a_new
         if ctx.prev_valid is not None:
-            s *= ctx.prev_valid[..., None]
+            _scale_channels(s, ctx.prev_valid)
         return s
 
     def _classify_pre(self, v, length):
@@ -459,7 +487,8 @@ class Composite(Mode):
         with np.errstate(invalid="ignore", divide="ignore"):
             ratio = np.where(tau > 1e-12, a / np.maximum(tau, 1e-30), np.float32(length) * np.ones_like(tau))
         out = np.empty(v.shape, np.float32)
-        out[..., :3] = v[..., :3] * ratio[..., None]
+        out[..., :3] = v[..., :3]
+        _scale_channels(out, ratio, 3)
         out[..., 3] = a
         return out
 
@@ -482,26 +511,59 @@ class Composite(Mode):
 
     # ------------------------------------------------------------------ compositing
     def sample(self, st, v, length, ctx):
+        if (self.pre is None and self.value_source == "scalar" and not self.needs_gradient
+                and np.isscalar(length)):
+            self._sample_plain(st, v, length, ctx)
+            return
         if self.value_source == "tau_rgb":
             s = self._classify_pre(v, length)
         elif self.pre is not None:
             s = self._classify_preintegrated(v, length, ctx)
         else:
             s = self._classify_post(v, length)
-        if ctx.valid is not None:
-            s *= ctx.valid[..., None]
-        if self.needs_gradient:
-            self._gradient_effects(s, v, length, ctx)
         acc = st["rgba"]
-        w = np.float32(1.0) - acc[..., 3]
-        s *= w[..., None]
+        # transmittance so far, zero for invalid samples (the mask is folded in once per ray, not per channel)
+        w = np.subtract(np.float32(1.0), acc[..., 3])
+        if ctx.valid is not None:
+            w *= ctx.valid
+        if self.needs_gradient:
+            s = self._gradient_effects(s, v, length, ctx)
+        _scale_channels(s, w)
+        acc += s
+
+    def _sample_plain(self, st, v, length, ctx):
+        """Post-classified, unshaded, one sample length: the same sums as :meth:`sample`, fewer passes.
+
+        The validity mask is folded into the transmittance ``w`` (one value per ray) and ``w`` is
+        applied channel by channel: numpy broadcasts over a trailing axis of 4 through an inner
+        loop of length 4, several times slower than four strided passes.
+        """
+        cls = self.cls
+        t = np.multiply(v, np.float32(cls.scale), dtype=np.float32)
+        t += np.float32(cls.offset)
+        s = cls.rgba_at(length).take(t.astype(np.int32), axis=0, mode="clip")
+        acc = st["rgba"]
+        w = np.subtract(np.float32(1.0), acc[..., 3])
+        if ctx.valid is not None:
+            w *= ctx.valid
+        for c in range(4):
+            ch = s[..., c]
+            ch *= w
         acc += s
 
     def _gradient_effects(self, s, v, length, ctx):
+        """Gradient modulation, contour weighting and post-shading of the valid samples with opacity > 0.
+
+        Returns ``s`` (changed in place when it is C-contiguous, else a contiguous copy).
+        """
+        s = np.ascontiguousarray(s)
         flat = s.reshape(-1, 4)
-        sel = np.flatnonzero(flat[:, 3] > 0)
+        ok = flat[:, 3] > 0
+        if ctx.valid is not None:
+            ok &= np.asarray(ctx.valid, dtype=bool).reshape(-1)
+        sel = np.flatnonzero(ok)
         if sel.size == 0:
-            return
+            return s
         g = ctx.gradient(sel)
         sub = flat.take(sel, axis=0)
         if self._gfac is not None or self.contour_exponent is not None:
@@ -514,20 +576,23 @@ class Composite(Mode):
                 w = np.float32(1.0) - c
                 w[mag <= np.float32(1e-10)] = 0.0
                 factor *= _ipow(w, float(self.contour_exponent))
-            sub *= factor[:, None]
+            _scale_channels(sub, factor)
         if self.shading == "post":
             # premultiplied: (a c)(ka + kd |n.l|) + a ks |n.h|**p
             sp = self.shading_params
             ndl, _ = _cos_view(g, ctx.view(sel))
             diff = ndl * np.float32(sp.diffuse)
             diff += np.float32(sp.ambient)
-            sub[:, :3] *= diff[:, None]
+            _scale_channels(sub, diff, 3)
             if sp.specular > 0:
                 spec = _ipow(ndl, sp.specular_power)
                 spec *= np.float32(sp.specular)
                 spec *= sub[:, 3]
-                sub[:, :3] += spec[:, None]
-        flat[sel] = sub
+                for c in range(3):
+                    ch = sub[:, c]
+                    ch += spec
+        _put_rows(flat, sel, sub)
+        return s
 
 
 class Isosurface(Mode):

@@ -1563,7 +1563,8 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
                 del cache[old]
         return hit
 
-    if use_dense and _transposed_ok(plan, mode, lblk, nearest):
+    simple = _transposed_ok(plan, mode, lblk, nearest)
+    if use_dense and simple:
         stats["dense_slabs"] += 1
         _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect)
     elif use_dense:
@@ -1571,8 +1572,9 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
         _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect)
     else:
         stats["compact_slabs"] += 1
-        _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level,
-                      tile_pix, cnt_tile, lblk, nearest, km)
+        _compact_slab(plan, mode, st_flat, stats, _TransposedPlanes(plan, blk, rect, stats) if simple else plane,
+                      rect, m0, m1, G, active, interior, level, tile_pix, cnt_tile, lblk, nearest, km,
+                      transposed=simple)
 
 
 def _preclassify_block(plan, mode, data, G):
@@ -1703,10 +1705,52 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
         arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k], 0, 1)
 
 
+class _TransposedPlanes:
+    """Planes of one slab over ``rect`` in C order (nb, na), resampled ``_BATCH_PLANES`` at a time on demand.
+
+    For the compact path of the modes of :func:`_transposed_ok`: the batched sparse products of
+    :func:`_resample_t_batch` (else one plane at a time by :func:`_resample_t`); samples are then
+    gathered from the flat plane at transposed offsets.
+    """
+
+    def __init__(self, plan, blk, rect, stats):
+        self.plan, self.blk, self.rect, self.stats = plan, blk, rect, stats
+        self.cache = {}
+        self.wanted = None
+
+    def want(self, ms):
+        """The planes the slab will ask for, in order (batches are cut from this list)."""
+        self.wanted = list(ms)
+
+    def __call__(self, m):
+        hit = self.cache.pop(m, None)
+        if hit is not None:
+            return hit
+        ms = [m]
+        if self.wanted is not None and m in self.wanted:
+            i = self.wanted.index(m)
+            ms = self.wanted[i:i + _BATCH_PLANES]
+        Y = _resample_t_batch(self.plan, self.blk, ms, self.rect) if len(ms) > 1 else None
+        if Y is None:
+            R = _resample_t(self.plan, self.blk, m, self.rect)
+            self.stats["samples_interpolated"] += R.size
+            return R
+        self.stats["samples_interpolated"] += Y.size
+        for n, mm in enumerate(ms[1:], start=1):
+            self.cache[mm] = Y[n]
+        return Y[0]
+
+
 def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix, cnt_tile,
-                  lblk, nearest, km):
+                  lblk, nearest, km, transposed: bool = False):
+    """Gather the active tiles' rays into compact groups and composite them plane by plane.
+
+    ``transposed``: ``plane(m)`` returns (nb, na) C-order planes (:class:`_TransposedPlanes`), for the
+    modes of :func:`_transposed_ok` only (no gradients, previous samples or labels).
+    """
     ra0, ra1, rb0, rb1 = rect
     rw = rb1 - rb0
+    rh = ra1 - ra0
     NA, NB = plan.NA, plan.NB
     needs_grad = mode.needs_gradient
     needs_prev = mode.needs_prev
@@ -1723,7 +1767,10 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
             pix = tile_pix[sel].reshape(-1)
             pa = pix // NB
             pb = pix % NB
-            rel = (np.clip(pa, ra0, ra1 - 1) - ra0) * rw + (np.clip(pb, rb0, rb1 - 1) - rb0)
+            if transposed:
+                rel = (np.clip(pb, rb0, rb1 - 1) - rb0) * rh + (np.clip(pa, ra0, ra1 - 1) - ra0)
+            else:
+                rel = (np.clip(pa, ra0, ra1 - 1) - ra0) * rw + (np.clip(pb, rb0, rb1 - 1) - rb0)
             g = {"pix": pix, "pa": pa, "pb": pb, "rel": rel, "level": int(lev), "interior": inner,
                  "st": {k: a[pix] for k, a in st_flat.items()}}
             if not inner or lev > 0 or needs_prev:
@@ -1733,6 +1780,8 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
                 g["delta"] = plan.delta.reshape(-1)[pix]
             groups.append(g)
     delta = np.float32(plan.delta) if is_par else None
+    if transposed:
+        plane.want([m for m in range(m0, m1) if any((m - m0) % (1 << g["level"]) == 0 for g in groups)])
     for m in range(m0, m1):
         todo = [g for g in groups if (m - m0) % (1 << g["level"]) == 0]
         if not todo:
