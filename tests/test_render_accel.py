@@ -40,6 +40,28 @@ def test_brick_grid_bounds_every_voxel_of_each_brick_and_its_apron():
     assert brick_grid(vox, brick=4) is g  # cached for this voxel array
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_slab_tile_counts_equal_the_per_ray_overlaps(seed):
+    """Per-tile sample counts of every slab, from one pass, equal the brute-force overlap sums."""
+    from voxel_voyage.core.render.shearwarp import _slab_tile_counts, _tile_reduce
+
+    rng = np.random.default_rng(seed)
+    T = 8
+    na, nb = T * int(rng.integers(1, 4)), T * int(rng.integers(1, 4))
+    n = int(rng.integers(1, 30))
+    mf = rng.integers(-3, n + 3, (na, nb))
+    me = mf + rng.integers(-3, n, (na, nb))
+    me[rng.random((na, nb)) < 0.2] = 0  # rays that miss the box
+    cuts = np.sort(rng.choice(np.arange(1, n + 5), size=min(int(rng.integers(1, 6)), n + 3), replace=False))
+    bounds = np.concatenate([[0], cuts]) + int(rng.integers(-2, 3))
+    got = _slab_tile_counts(mf, me, bounds, T)
+    assert got.shape == (bounds.size - 1, na // T, nb // T)
+    for s in range(bounds.size - 1):
+        ref = _tile_reduce(np.maximum(np.minimum(me, bounds[s + 1]) - np.maximum(mf, bounds[s]), 0), T, np.sum)
+        np.testing.assert_array_equal(got[s], ref)
+
+
 def test_reclassifying_after_a_tf_change_reads_no_voxels(colon):
     vol, _ = colon
     g = brick_grid(vol.voxels, brick=8)

@@ -885,8 +885,10 @@ class _PlaneContext(SampleContext):
     indices into the plane, ``pix``: flat indices into the intermediate image).
     """
 
-    def __init__(self, plan, G, Rp, R, Rn, scale_u, scale_v, depth_c, km=1, dense=None, rel=None, pix=None):
+    def __init__(self, plan, G, Rp, R, Rn, scale_u, scale_v, depth_c, km=1, dense=None, rel=None, pix=None,
+                 transposed: bool = False):
         self.plan = plan
+        self.transposed = bool(transposed)  # planes are (nb, na): a runs along the rows' contiguous axis
         self.G = G
         self.Rp, self.R, self.Rn = Rp, R, Rn
         self.su = np.float32(scale_u)
@@ -906,6 +908,8 @@ class _PlaneContext(SampleContext):
             return self._rel[sel]
         w_s, r_off, c_off, _, _ = self._dense
         r, c = np.divmod(sel, w_s)
+        if self.transposed:
+            return (c + c_off) * self.R.shape[1] + (r + r_off)
         return (r + r_off) * self.R.shape[1] + (c + c_off)
 
     def _p_index(self, sel):
@@ -923,12 +927,12 @@ class _PlaneContext(SampleContext):
         Rf = R.reshape(-1)
         plan = self.plan
         sc = plan.frame_scale
-        oa = self.ka * nc
+        oa, ob = (self.ka, self.kb * nc) if self.transposed else (self.ka * nc, self.kb)
         da = Rf.take(np.minimum(ri + oa, n))
         da -= Rf.take(np.maximum(ri - oa, 0))
         da *= np.float32(1.0 / (2 * self.ka)) / self.su
-        db = Rf.take(np.minimum(ri + self.kb, n))
-        db -= Rf.take(np.maximum(ri - self.kb, 0))
+        db = Rf.take(np.minimum(ri + ob, n))
+        db -= Rf.take(np.maximum(ri - ob, 0))
         db *= np.float32(1.0 / (2 * self.kb)) / self.sv
         km = np.float32(self.km)
         if self.Rp is not None and self.Rn is not None:
@@ -1369,6 +1373,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     sc1 = plan.plane_map(float(plan.P_of(m_hi - 1)))
     smin = min(sc0[1], sc0[3], sc1[1], sc1[3])
     grad_margin = max(1, int(round(1.0 / smin))) if smin < 1 else 1
+    bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
+    cnt_slabs = _slab_tile_counts(mf, me, bounds, T)
     for si in range(n_slabs):
         m0 = int(ms[starts[si]])
         m1 = int(ms[ends[si] - 1]) + 1
@@ -1378,8 +1384,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         if not np.any(in_slab):
             stats["slabs_skipped"] += 1
             continue
-        cnt_pix = np.maximum(np.minimum(me, m1) - np.maximum(mf, m0), 0)
-        cnt_tile = _tile_reduce(cnt_pix, T, np.sum)
+        cnt_tile = cnt_slabs[si]
         alive = mode.alive(st)
         if alive is not None:
             t_alive = _tile_reduce(alive, T, np.any)
@@ -1418,7 +1423,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 # tiles mixing terminated rays with rays that only see empty bricks: look per ray
                 mixed = active & needs & ~_tile_reduce(alive, T, np.all)
                 if np.any(mixed):
-                    needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive & (cnt_pix > 0), tile_pix, Pa, Pb, B,
+                    in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
+                    needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive & in_pix, tile_pix, Pa, Pb, B,
                                                             nbu, nbv)
             empty = active & ~needs
             active &= needs
@@ -1462,6 +1468,41 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         stats["focus_mask_int"] = fm
     stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"] - stats["samples_skipped"]
                                      - stats["samples_terminated"])
+
+
+def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
+    """Samples of every t x t tile in every slab: ``out[s, i, j]`` = sum over the tile's rays of
+    ``max(0, min(me, bounds[s+1]) - max(mf, bounds[s]))`` (rays sample planes ``mf <= m < me``).
+
+    One pass over the rays for all slabs: per ray, ``clip(b, mf, me)`` is ``mf`` below its first
+    plane, ``b`` inside and ``me`` beyond, so its tile sums are cumulative sums of three
+    per-boundary histograms.
+    """
+    na, nb = mf.shape
+    nta, ntb = na // t, nb // t
+    bounds = np.asarray(bounds, np.int64)
+    nbd = bounds.size
+    ok = me > mf
+    f = np.where(ok, mf, 0).astype(np.int64)
+    e = np.where(ok, me, 0).astype(np.int64)
+    tile = (np.arange(na)[:, None] // t) * ntb + (np.arange(nb)[None, :] // t)
+    kf = np.searchsorted(bounds, f, side="left")  # boundaries below the first plane: clip = mf
+    ke = np.searchsorted(bounds, e, side="right")  # boundaries from here on: clip = me
+    width = nbd + 1
+    n_t = nta * ntb
+    base = (tile * width).reshape(-1)
+
+    def hist(k, w=None):
+        return np.bincount(base + k.reshape(-1), weights=None if w is None else w.reshape(-1).astype(np.float64),
+                           minlength=n_t * width).reshape(n_t, width)
+
+    below = hist(np.zeros_like(kf), f) - hist(kf, f)  # + mf at 0, - mf at kf
+    beyond = hist(ke, e)
+    inside = hist(kf) - hist(ke)
+    G = (np.cumsum(below, axis=1)[:, :nbd] + np.cumsum(beyond, axis=1)[:, :nbd]
+         + np.cumsum(inside, axis=1)[:, :nbd] * bounds[None, :])
+    cnt = np.rint(np.diff(G, axis=1)).astype(np.int64)  # (n_t, slabs)
+    return cnt.T.reshape(nbd - 1, nta, ntb)
 
 
 def _split_regions(active, gap: int = 1):
@@ -1564,6 +1605,10 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
         return hit
 
     simple = _transposed_ok(plan, mode, lblk, nearest)
+    if not simple and _sparse_planes_ok(plan, mode, lblk, nearest):
+        # gradient / previous-sample modes: the same batched sparse planes, kept for the -+km neighbours
+        plane = _TransposedPlanes(plan, blk, rect, stats, keep=2 * km + 1)
+        plane.want(range(m_first_needed, m_last_needed + 1))
     if use_dense and simple:
         stats["dense_slabs"] += 1
         _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect)
@@ -1572,9 +1617,10 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
         _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect)
     else:
         stats["compact_slabs"] += 1
-        _compact_slab(plan, mode, st_flat, stats, _TransposedPlanes(plan, blk, rect, stats) if simple else plane,
-                      rect, m0, m1, G, active, interior, level, tile_pix, cnt_tile, lblk, nearest, km,
-                      transposed=simple)
+        if simple:
+            plane = _TransposedPlanes(plan, blk, rect, stats)
+        _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix,
+                      cnt_tile, lblk, nearest, km, transposed=isinstance(plane, _TransposedPlanes))
 
 
 def _preclassify_block(plan, mode, data, G):
@@ -1610,6 +1656,7 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
     needs_prev = mode.needs_prev
     mf, me = plan.mf, plan.me
     is_par = not plan.perspective
+    tr = getattr(plane, "transposed", False)  # planes (nb, na): samples are views of their transpose
     prev_rect = plan.valid_rect(m0 - 1)
     for m in range(m0, m1):
         vr = plan.valid_rect(m)
@@ -1620,7 +1667,7 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
             continue
         R = plane(m)
         sub = (slice(a0 - ra0, a1 - ra0), slice(b0 - rb0, b1 - rb0))
-        v = R[sub]
+        v = R[sub[::-1]].T if tr else R[sub]
         view = (slice(a0, a1), slice(b0, b1))
         s_loc = {k: arr[view] for k, arr in st.items()}
         ctx = None
@@ -1631,14 +1678,14 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
         ou, su, ov, sv = plan.plane_map(P)
 
         ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
-                            dense=(b1 - b0, a0 - ra0, b0 - rb0, a0, b0))
+                            dense=(b1 - b0, a0 - ra0, b0 - rb0, a0, b0), transposed=tr)
         if plan.need_mask:
             ctx.valid = (mf[view] <= m) & (me[view] > m)
             n_valid = int(np.count_nonzero(ctx.valid))
         else:
             n_valid = (a1 - a0) * (b1 - b0)
         if needs_prev:
-            ctx.prev = Rprev[sub]
+            ctx.prev = Rprev[sub[::-1]].T if tr else Rprev[sub]
             if plan.need_mask:
                 ctx.prev_valid = (mf[view] <= m - 1) & (me[view] > m - 1)
             else:
@@ -1666,6 +1713,12 @@ def _transposed_ok(plan, mode, lblk, nearest) -> bool:
     simple = type(mode) in (MIP, MinIP) or (type(mode) is Composite and not mode.needs_gradient
                                             and not mode.needs_prev and mode.value_source == "scalar")
     return simple and lblk is None and not nearest and not plan.perspective and not plan.need_mask
+
+
+def _sparse_planes_ok(plan, mode, lblk, nearest) -> bool:
+    """Whether a slab's planes can come from :class:`_TransposedPlanes` (scalar values, linear
+    interpolation, parallel rays, no labels); gradients and previous samples index them transposed."""
+    return mode.value_source == "scalar" and lblk is None and not nearest and not plan.perspective
 
 
 def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
@@ -1713,32 +1766,43 @@ class _TransposedPlanes:
     gathered from the flat plane at transposed offsets.
     """
 
-    def __init__(self, plan, blk, rect, stats):
+    transposed = True
+
+    def __init__(self, plan, blk, rect, stats, keep: int = 0):
         self.plan, self.blk, self.rect, self.stats = plan, blk, rect, stats
+        self.keep = int(keep)  # planes below m - keep are dropped (gradients reuse m -+ km)
         self.cache = {}
         self.wanted = None
 
     def want(self, ms):
         """The planes the slab will ask for, in order (batches are cut from this list)."""
-        self.wanted = list(ms)
+        self.wanted = sorted(set(ms))
 
     def __call__(self, m):
-        hit = self.cache.pop(m, None)
+        hit = self.cache.get(m)
         if hit is not None:
+            if self.keep == 0:
+                del self.cache[m]
             return hit
         ms = [m]
         if self.wanted is not None and m in self.wanted:
             i = self.wanted.index(m)
-            ms = self.wanted[i:i + _BATCH_PLANES]
+            ms = [mm for mm in self.wanted[i:i + _BATCH_PLANES] if mm not in self.cache]
         Y = _resample_t_batch(self.plan, self.blk, ms, self.rect) if len(ms) > 1 else None
         if Y is None:
             R = _resample_t(self.plan, self.blk, m, self.rect)
             self.stats["samples_interpolated"] += R.size
-            return R
-        self.stats["samples_interpolated"] += Y.size
-        for n, mm in enumerate(ms[1:], start=1):
-            self.cache[mm] = Y[n]
-        return Y[0]
+            out = {m: R}
+        else:
+            self.stats["samples_interpolated"] += Y.size
+            out = {mm: Y[n] for n, mm in enumerate(ms)}
+        if self.keep:
+            for old in [k for k in self.cache if k < m - self.keep]:
+                del self.cache[old]
+            self.cache.update(out)
+        else:
+            self.cache.update({k: v for k, v in out.items() if k != m})
+        return out[m]
 
 
 def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix, cnt_tile,
@@ -1780,7 +1844,7 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
                 g["delta"] = plan.delta.reshape(-1)[pix]
             groups.append(g)
     delta = np.float32(plan.delta) if is_par else None
-    if transposed:
+    if transposed and plane.wanted is None:
         plane.want([m for m in range(m0, m1) if any((m - m0) % (1 << g["level"]) == 0 for g in groups)])
     for m in range(m0, m1):
         todo = [g for g in groups if (m - m0) % (1 << g["level"]) == 0]
@@ -1801,7 +1865,8 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
             v = Rf.take(rel, axis=0)
             k = 1 << g["level"]
 
-            ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km, rel=rel, pix=g["pix"])
+            ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km, rel=rel, pix=g["pix"],
+                                transposed=transposed)
             base = delta if is_par else g["delta"]
             if g["interior"] and g["level"] == 0:
                 length = base
