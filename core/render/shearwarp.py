@@ -1362,7 +1362,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     # slabs: consecutive planes in the same brick layer along p
     ms = np.arange(m_lo, m_hi)
     Ps = plan.P_of(ms)
-    layer = np.clip(np.floor(Ps / B), 0, n_bp - 1).astype(np.int64)
+    # a slab spans `layers` brick layers: fewer, thicker slabs cost less per-slab work (tile queries,
+    # blocks, batches) but skip and terminate more coarsely along the rays
+    layers = _slab_layers(mode, n_bp)
+    layer = np.clip(np.floor(Ps / (B * layers)), 0, (n_bp - 1) // layers).astype(np.int64)
     cuts = np.flatnonzero(np.diff(layer)) + 1
     starts = np.concatenate([[0], cuts])
     ends = np.concatenate([cuts, [ms.size]])
@@ -1470,6 +1473,17 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                                      - stats["samples_terminated"])
 
 
+#: brick layers per slab: modes that never terminate (and rarely skip) take thicker slabs
+SLAB_LAYERS = {"terminating": 2, "other": 4}
+#: ... but every ray keeps at least this many slabs along the principal axis (small volumes: one layer each)
+MIN_SLABS = 16
+
+
+def _slab_layers(mode, n_layers: int) -> int:
+    want = SLAB_LAYERS["terminating" if mode.termination is not None else "other"]
+    return int(max(1, min(want, n_layers // MIN_SLABS)))
+
+
 def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
     """Samples of every t x t tile in every slab: ``out[s, i, j]`` = sum over the tile's rays of
     ``max(0, min(me, bounds[s+1]) - max(mf, bounds[s]))`` (rays sample planes ``mf <= m < me``).
@@ -1486,8 +1500,11 @@ def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
     f = np.where(ok, mf, 0).astype(np.int64)
     e = np.where(ok, me, 0).astype(np.int64)
     tile = (np.arange(na)[:, None] // t) * ntb + (np.arange(nb)[None, :] // t)
-    kf = np.searchsorted(bounds, f, side="left")  # boundaries below the first plane: clip = mf
-    ke = np.searchsorted(bounds, e, side="right")  # boundaries from here on: clip = me
+    # boundaries below the first plane (clip = mf) and up to the last (beyond: clip = me), by table lookup
+    lo = int(min(f.min(), e.min(), bounds[0]))
+    grid = np.arange(lo, int(max(f.max(), e.max(), bounds[-1])) + 1)
+    kf = np.searchsorted(bounds, grid, side="left").take(f - lo)
+    ke = np.searchsorted(bounds, grid, side="right").take(e - lo)
     width = nbd + 1
     n_t = nta * ntb
     base = (tile * width).reshape(-1)
