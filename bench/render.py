@@ -6,6 +6,7 @@ runtime or test dependency)::
 
     .venv/bin/python bench/render.py            # full: 512x512x400 colon phantom + chest CT, 512^2
     .venv/bin/python bench/render.py --quick    # 256-class phantom, 256^2, fewer steps
+    .venv/bin/python bench/render.py --no-accuracy --no-chest   # only the speed targets on the phantom
 
 Prints three tables (Markdown) and writes ``out/bench/render.json`` and
 plots ``docs/img/render_*.png``:
@@ -167,7 +168,8 @@ def md_table(rows, cols) -> str:
 
 
 # ----------------------------------------------------------------------------- 1. targets
-def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str) -> list:
+def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, threads: int = 1,
+            compare_threads: int | None = 2) -> list:
     rows = []
     obl = dict(view=None, azimuth_deg=30, elevation_deg=20)
     cam_ap = view_camera(vol, view="ap", size=size)
@@ -191,10 +193,14 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str) 
     for name, kw, blend, tfname, shade, target in cases:
         cam = cam_ap if name.startswith("AP") else cam_obl
         tf = load_preset(tfname)
-        res, t, c = best_of(lambda: render(vol, camera=cam, **kw), repeats)
-        row = {"volume": label, "case": name, "ours_s": f"{t:.3f}", "ours_cpu_s": f"{c:.3f}",
+        res, t, c = best_of(lambda: render(vol, camera=cam, threads=threads, **kw), repeats)
+        row = {"volume": label, "case": name, "ours_s": f"{t:.3f}", "ours_cpu_s": f"{c:.3f}", "threads": threads,
                "samples": res.stats["samples"], "samples_skipped": res.stats["samples_skipped"],
                "rays_terminated_early": res.stats["rays_terminated_early"]}
+        if compare_threads and compare_threads != threads:
+            # the same render on more row bands, in the same run: what threads buy on this machine
+            _, t_more, _ = best_of(lambda: render(vol, camera=cam, threads=compare_threads, **kw), repeats)
+            row[f"ours_{compare_threads}_threads_s"] = f"{t_more:.3f}"
         if use_vtk:
             v = vtk_render(vol, cam, blend=blend, tf=tf, shade=shade, step_mm=kw["step_mm"], repeats=repeats)
             vt = v["best_seconds"]
@@ -350,7 +356,7 @@ if t:
     vtk = [float(r["ref_s"]) for r in t]
     vtk_first = [float(r["ref_first_s"]) for r in t]
     y = list(range(len(t)))
-    ax.barh([i + 0.27 for i in y], ours, 0.27, label="Voxel Voyage (numpy, 2 threads)")
+    ax.barh([i + 0.27 for i in y], ours, 0.27, label="Voxel Voyage (numpy, 1 thread)")
     ax.barh(y, vtk, 0.27, label="VTK fixed-point ray caster, repeated render (2 threads)")
     ax.barh([i - 0.27 for i in y], vtk_first, 0.27, label="VTK first render (gradient/normal set-up)")
     ax.set_yticks(y)
@@ -406,6 +412,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-chest", action="store_true")
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1, help="threads of ours in the target rows (default 1)")
+    ap.add_argument("--compare-threads", type=int, default=2,
+                    help="also time ours with this many threads in the same run (0: no)")
     ap.add_argument("--plots", default=str(REPO / "docs" / "img"))
     ap.add_argument("--json", default=str(OUT / "render.json"), help="where the results go")
     ap.add_argument("--replot", metavar="JSON", default=None, help="only redraw the plots from a results file")
@@ -420,10 +429,12 @@ def main(argv=None) -> int:
     print(f"colon phantom {vol.shape} {vol.spacing_mm} mm, images {size}^2, VTK {'on' if use_vtk else 'off'}",
           flush=True)
     result = {"machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "size": size}
-    result["targets"] = targets(vol, size=size, repeats=args.repeats, use_vtk=use_vtk, label="colon phantom")
+    tkw = dict(threads=args.threads, compare_threads=args.compare_threads or None)
+    result["targets"] = targets(vol, size=size, repeats=args.repeats, use_vtk=use_vtk, label="colon phantom", **tkw)
     chest = None if args.no_chest else chest_volume()
     if chest is not None:
-        result["targets"] += targets(chest, size=size, repeats=args.repeats, use_vtk=use_vtk, label="chest CT")
+        result["targets"] += targets(chest, size=size, repeats=args.repeats, use_vtk=use_vtk, label="chest CT",
+                                     **tkw)
     if not args.no_accuracy:
         steps = [2.0, 1.0, 0.5] if args.quick else [2.0, 1.0, 0.5, 0.25]
         result["accuracy"] = accuracy(vol, size=size // 2, steps=steps, ref_step=0.125, label="colon phantom")
@@ -435,7 +446,7 @@ def main(argv=None) -> int:
     tmp = jpath.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     os.replace(tmp, jpath)
-    cols = ["volume", "case", "ours_s", "ours_cpu_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
+    cols = ["volume", "case", "ours_s", "ours_cpu_s", f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
             "cpu_ratio", "target", "met",
             "image_rms_vs_vtk", "samples", "samples_brute_force", "reduction", "max_pixel_change"]
     print("\n## Targets\n")

@@ -52,7 +52,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-skipping", action="store_true", help="no empty-space skipping")
     p.add_argument("--engine", choices=("auto", "shearwarp", "raycast"), default="auto",
                    help="traversal (default auto: slice order)")
-    p.add_argument("--threads", metavar="N", type=int, default=None, help="worker threads (default 2)")
+    p.add_argument("--threads", metavar="N", type=int, default=None, help="worker threads of the slice-order engine (default 1; more measured no faster here)")
     p.add_argument("--clip-box", metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"), type=float, nargs=6, default=None,
                    help="render only this box: two opposite corners in LPS mm (e.g. a slab for MinIP)")
     p.add_argument("--out", metavar="PNG", required=True, help="output PNG")

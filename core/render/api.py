@@ -25,6 +25,11 @@ from .shearwarp import NotSupported, shear_warp
 
 __all__ = ["render", "RenderResult", "MODES", "ENGINES", "build_mode", "to_display"]
 
+#: threads of the slice-order engine when ``render(threads=None)``.  One: numpy's passes over
+#: plane-sized arrays contend for cache and memory bandwidth, and on the 2-core bench machine two
+#: row bands ran at 0.8-1.0x the speed of one (interleaved runs, bench/render.py --threads).
+DEFAULT_THREADS = 1
+
 #: Render modes of :func:`render`.
 MODES = ("xray", "average", "mip", "minip", "dvr", "iso", "contour", "twolevel")
 #: Traversal engines.
@@ -203,7 +208,8 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     lut_size : classification table size (default: one entry per integer value, at most 8192)
     brick : min-max brick edge in voxels
     intermediate_scale : shear-warp intermediate pixel spacing multiplier (None: automatic)
-    threads : worker threads of the slice-order engine (default: 2, or 1 on a one-core machine)
+    threads : worker threads of the slice-order engine (default 1: row bands on two threads measured
+        0.8-1.0x the one-thread speed on the 2-core bench machine, see docs/accuracy.md)
     window : (level, width) for :meth:`RenderResult.to_uint8` (default: the preset's)
     progress : callable(fraction, message)
     """
@@ -236,7 +242,7 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     if importance is not None and not isinstance(importance, Importance):
         raise ValidationError("importance must be an Importance(...)")
     if threads is None:
-        threads = min(2, os.cpu_count() or 1)
+        threads = DEFAULT_THREADS
     threads = int(threads)
     if not 1 <= threads <= 64:
         raise ValidationError(f"threads must be 1..64, got {threads}")
