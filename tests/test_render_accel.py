@@ -118,8 +118,25 @@ def test_skipping_is_exact_for_scalar_and_iso_modes(colon, mode):
         b = render(vol, camera=cam, mode=mode, engine=engine, step_mm=2.0, skipping=True)
         scale = max(1.0, float(np.abs(a.image).max()))
         assert np.abs(a.image - b.image).max() <= 1e-5 * scale
-        if mode in ("mip", "iso"):  # (noisy air is not attenuation-free: X-ray keeps its samples)
+        if mode == "iso":  # (noisy air is not attenuation-free: X-ray keeps its samples)
             assert b.stats["samples"] < a.stats["samples"]
+
+
+def test_mip_skipping_leaves_out_bricks_below_the_maximum_so_far(colon):
+    """A bright layer at the front of every ray: nothing behind it can raise the maximum, so it is skipped."""
+    vol, _ = colon
+    vox = vol.voxels.copy()
+    vox[:, :6, :] = 3000  # the anterior rows (j = 0 is anterior in LPS)
+    bright = Volume(vox, spacing_mm=vol.spacing_mm, origin_mm=vol.origin_mm, direction=vol.direction)
+    # AP, 40 px: every ray enters through the bright face (and the image is not on the voxel grid, so
+    # the slice-order engine composites slabs instead of reducing voxels directly)
+    cam = view_camera(bright, view=None, azimuth_deg=0, elevation_deg=0, size=40)
+    for engine in ENGINES:
+        a = render(bright, camera=cam, mode="mip", engine=engine, step_mm=2.0, skipping=False, threads=1)
+        b = render(bright, camera=cam, mode="mip", engine=engine, step_mm=2.0, skipping=True, threads=1)
+        assert np.abs(a.image - b.image).max() <= 1e-5 * 3000, engine
+        assert b.stats["samples"] < 0.5 * a.stats["samples"], engine
+        assert b.stats["samples"] + b.stats["samples_skipped"] == a.stats["samples"], engine
 
 
 def test_stats_add_up(colon):

@@ -1421,7 +1421,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             if meas is None:
                 needs = tmax > 0.5
             else:
-                needs = tmax > _tile_reduce(meas, T, np.min)
+                # only rays that sample this slab can gain from its bricks (rays that miss the box, or
+                # have not reached it yet, keep a -inf maximum and must not hold their tile back)
+                in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
+                needs = tmax > _tile_reduce(np.where(in_pix, meas, np.float32(np.inf)), T, np.min)
             if alive is not None and meas is None:
                 # tiles mixing terminated rays with rays that only see empty bricks: look per ray
                 mixed = active & needs & ~_tile_reduce(alive, T, np.all)
