@@ -93,12 +93,13 @@ def vtk_available() -> bool:
     return r.returncode == 0
 
 
-def vtk_render(vol: Volume, cam, *, blend: str, tf, shade: bool, step_mm: float, repeats: int) -> dict:
+def vtk_render(vol: Volume, cam, *, blend: str, tf, shade: bool, step_mm: float, repeats: int,
+               threads: int = 2) -> dict:
     npy = vol.metadata["path"]
     with tempfile.TemporaryDirectory(prefix="vvbench-") as tmp:
         out = Path(tmp) / "img.npy"
         job = {"volume_npy": npy, "spacing_mm": list(vol.spacing_mm), "origin_mm": vol.origin_mm.tolist(),
-               "blend": blend, "sample_distance_mm": step_mm, "threads": 2, "image_size": list(cam.image_size),
+               "blend": blend, "sample_distance_mm": step_mm, "threads": int(threads), "image_size": list(cam.image_size),
                "camera": {"position_mm": list(cam.position_mm), "look_at_mm": list(cam.look_at_mm),
                           "up": cam.up_vector.tolist(), "parallel_scale_mm": cam.width_mm * cam.image_size[1]
                           / cam.image_size[0] / 2.0},
@@ -169,7 +170,7 @@ def md_table(rows, cols) -> str:
 
 # ----------------------------------------------------------------------------- 1. targets
 def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, threads: int = 1,
-            compare_threads: int | None = 2) -> list:
+            compare_threads: int | None = 2, vtk_one_thread: bool = False) -> list:
     rows = []
     obl = dict(view=None, azimuth_deg=30, elevation_deg=20)
     cam_ap = view_camera(vol, view="ap", size=size)
@@ -213,6 +214,11 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
                         "ref_first_s": f"{v['first_seconds']:.3f}", "ratio": f"{t / vt:.2f}",
                         "image_rms_vs_vtk": f"{rms(ours_rgb, vtk_rgb):.4f}",
                         "image_mean_abs_vs_vtk": f"{float(np.mean(np.abs(ours_rgb - vtk_rgb))):.4f}"})
+            if vtk_one_thread:
+                v1 = vtk_render(vol, cam, blend=blend, tf=tf, shade=shade, step_mm=kw["step_mm"], repeats=repeats,
+                                threads=1)
+                row["ref_1_thread_s"] = f"{v1['best_seconds']:.3f}"
+                row["ratio_vs_1_thread"] = f"{t / v1['best_seconds']:.2f}"
             if target is not None:
                 row["target"] = f"<= {target}"
                 row["met"] = t / vt <= target
@@ -413,6 +419,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="threads of ours in the target rows (default 1)")
+    ap.add_argument("--vtk-one-thread", action="store_true", help="also time VTK on one thread in the same run")
     ap.add_argument("--compare-threads", type=int, default=2,
                     help="also time ours with this many threads in the same run (0: no)")
     ap.add_argument("--plots", default=str(REPO / "docs" / "img"))
@@ -429,7 +436,7 @@ def main(argv=None) -> int:
     print(f"colon phantom {vol.shape} {vol.spacing_mm} mm, images {size}^2, VTK {'on' if use_vtk else 'off'}",
           flush=True)
     result = {"machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "size": size}
-    tkw = dict(threads=args.threads, compare_threads=args.compare_threads or None)
+    tkw = dict(threads=args.threads, compare_threads=args.compare_threads or None, vtk_one_thread=args.vtk_one_thread)
     result["targets"] = targets(vol, size=size, repeats=args.repeats, use_vtk=use_vtk, label="colon phantom", **tkw)
     chest = None if args.no_chest else chest_volume()
     if chest is not None:
@@ -446,7 +453,7 @@ def main(argv=None) -> int:
     tmp = jpath.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     os.replace(tmp, jpath)
-    cols = ["volume", "case", "ours_s", "ours_cpu_s", f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
+    cols = ["volume", "case", "ours_s", "ours_cpu_s", f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio", "ref_1_thread_s", "ratio_vs_1_thread",
             "cpu_ratio", "target", "met",
             "image_rms_vs_vtk", "samples", "samples_brute_force", "reduction", "max_pixel_change"]
     print("\n## Targets\n")
