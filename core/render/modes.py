@@ -511,10 +511,6 @@ class Composite(Mode):
 
     # ------------------------------------------------------------------ compositing
     def sample(self, st, v, length, ctx):
-        if (self.pre is None and self.value_source == "scalar" and not self.needs_gradient
-                and np.isscalar(length)):
-            self._sample_plain(st, v, length, ctx)
-            return
         if self.value_source == "tau_rgb":
             s = self._classify_pre(v, length)
         elif self.pre is not None:
@@ -529,26 +525,6 @@ class Composite(Mode):
         if self.needs_gradient:
             s = self._gradient_effects(s, v, length, ctx)
         _scale_channels(s, w)
-        acc += s
-
-    def _sample_plain(self, st, v, length, ctx):
-        """Post-classified, unshaded, one sample length: the same sums as :meth:`sample`, fewer passes.
-
-        The validity mask is folded into the transmittance ``w`` (one value per ray) and ``w`` is
-        applied channel by channel: numpy broadcasts over a trailing axis of 4 through an inner
-        loop of length 4, several times slower than four strided passes.
-        """
-        cls = self.cls
-        t = np.multiply(v, np.float32(cls.scale), dtype=np.float32)
-        t += np.float32(cls.offset)
-        s = cls.rgba_at(length).take(t.astype(np.int32), axis=0, mode="clip")
-        acc = st["rgba"]
-        w = np.subtract(np.float32(1.0), acc[..., 3])
-        if ctx.valid is not None:
-            w *= ctx.valid
-        for c in range(4):
-            ch = s[..., c]
-            ch *= w
         acc += s
 
     def _gradient_effects(self, s, v, length, ctx):
