@@ -52,7 +52,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-skipping", action="store_true", help="no empty-space skipping")
     p.add_argument("--engine", choices=("auto", "shearwarp", "raycast"), default="auto",
                    help="traversal (default auto: slice order)")
-    p.add_argument("--threads", metavar="N", type=int, default=None, help="worker threads of the slice-order engine (default 1; more measured no faster here)")
+    p.add_argument("--threads", metavar="N", type=int, default=None,
+                   help="worker threads of the slice-order engine (default 1; more measured no faster here)")
+    p.add_argument("--processes", metavar="N", type=int, default=None,
+                   help="forked worker processes of the slice-order engine (default: automatic, up to 2 on "
+                        "large renders on Linux; 1 renders in this process)")
     p.add_argument("--clip-box", metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"), type=float, nargs=6, default=None,
                    help="render only this box: two opposite corners in LPS mm (e.g. a slab for MinIP)")
     p.add_argument("--out", metavar="PNG", required=True, help="output PNG")
@@ -104,6 +108,7 @@ def run(args) -> int:
     res = render(vol, camera=cam, mode=args.mode, tf=tf, step_mm=args.step,
                  early_termination=None if args.no_early_termination else 0.99,
                  skipping=not args.no_skipping, iso_value=args.iso, engine=args.engine, threads=args.threads,
+                 processes=args.processes,
                  clip_box_mm=None if args.clip_box is None else (args.clip_box[:3], args.clip_box[3:]))
     res.save_png(out)
     if args.out_npy:

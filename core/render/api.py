@@ -177,8 +177,8 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
            preintegration_size: int = 512, iso_value: float | None = None, beta: int | None = None,
            importance: Importance | None = None, clip_box_mm=None, clip_planes=None,
            mu_water_per_mm: float = MU_WATER_PER_MM, background: float | None = None, lut_size: int | None = None,
-           brick: int = 8, intermediate_scale: float | None = None, threads: int | None = None, window=None,
-           progress=None) -> RenderResult:
+           brick: int = 8, intermediate_scale: float | None = None, threads: int | None = None,
+           processes: int | None = None, window=None, progress=None) -> RenderResult:
     """Render ``volume`` in one of :data:`MODES`.
 
     Parameters
@@ -210,6 +210,10 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     intermediate_scale : shear-warp intermediate pixel spacing multiplier (None: automatic)
     threads : worker threads of the slice-order engine (default 1: row bands on two threads measured
         0.8-1.0x the one-thread speed on the 2-core bench machine, see docs/accuracy.md)
+    processes : forked worker processes of the slice-order engine, one row band each (see
+        :mod:`.parallel`); None: automatic, up to :data:`~.parallel.AUTO_MAX_PROCESSES` on large
+        renders where forking is safe (Linux, outside Blender), else 1.  Where the platform cannot
+        fork, a number above 1 renders in one process (``stats["processes"]`` says what ran).
     window : (level, width) for :meth:`RenderResult.to_uint8` (default: the preset's)
     progress : callable(fraction, message)
     """
@@ -246,6 +250,10 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     threads = int(threads)
     if not 1 <= threads <= 64:
         raise ValidationError(f"threads must be 1..64, got {threads}")
+    if processes is not None:
+        processes = int(processes)
+        if not 1 <= processes <= 64:
+            raise ValidationError(f"processes must be 1..64, got {processes}")
     if camera is None:
         camera = view_camera(volume, view="ap", size=512)
     if not isinstance(camera, Camera):
@@ -305,7 +313,7 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
                 return shear_warp(volume, camera, m, step_mm=step_mm, region=region, interpolation=interpolation,
                                   skipping=skipping, bricks=bricks, beta=beta, importance=imp, labels=mode_labels,
                                   focus_labels=focus_labels, intermediate_scale=intermediate_scale,
-                                  threads=threads, progress=progress)
+                                  threads=threads, processes=processes, progress=progress)
             except NotSupported as exc:
                 if eng == "shearwarp":
                     raise ValidationError(f"the slice-order engine cannot render this view: {exc}") from None

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..errors import GeometryError, ValidationError
 from ..volume import Volume
+from .geometry import rows_dot
 
 __all__ = ["Camera", "view_camera", "VIEWS", "view_direction"]
 
@@ -195,15 +196,15 @@ class Camera:
         p = np.asarray(points_mm, dtype=np.float64)
         fwd, right, up = self._frame
         rel = p - self.eye
-        depth = rel @ fwd
+        depth = rows_dot(rel, fwd)
         ex, ey = self.half_extent()
         if self.perspective:
             with np.errstate(divide="ignore", invalid="ignore"):
-                xn = (rel @ right) / (depth * ex)
-                yn = (rel @ up) / (depth * ey)
+                xn = rows_dot(rel, right) / (depth * ex)
+                yn = rows_dot(rel, up) / (depth * ey)
         else:
-            xn = (rel @ right) / ex
-            yn = (rel @ up) / ey
+            xn = rows_dot(rel, right) / ex
+            yn = rows_dot(rel, up) / ey
         w, h = self.image_size
         return (xn + 1.0) * w / 2.0, (1.0 - yn) * h / 2.0, depth
 

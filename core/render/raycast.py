@@ -22,7 +22,8 @@ import time
 
 import numpy as np
 
-from .geometry import ClipRegion, ray_intervals
+from ..small_linalg import inv3
+from .geometry import ClipRegion, ray_intervals, rows_times
 from .modes import Mode, SampleContext
 from .sampling import gradient_points, sample_points
 
@@ -101,9 +102,9 @@ def raycast(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion, i
     o = o.reshape(-1, 3)
     d = d.reshape(-1, 3)
     a = volume.affine
-    minv = np.linalg.inv(a[:3, :3])
-    o_idx = (o - a[:3, 3]) @ minv.T
-    d_idx = d @ minv.T
+    minv = inv3(a[:3, :3])
+    o_idx = rows_times(o - a[:3, 3], minv.T)
+    d_idx = rows_times(d, minv.T)
     t_in, t_out = ray_intervals(o_idx, d_idx, region, t_min=0.0)
     n_rays = o.shape[0]
     hit = np.flatnonzero(t_out > t_in + 1e-9)

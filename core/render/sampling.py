@@ -92,7 +92,7 @@ def gradient_points(vox: np.ndarray, ijk: np.ndarray, minv_t: np.ndarray, *, int
         q[:, a] -= 2 * h
         fm = sample_points(vox, q, interpolation=interpolation)
         g[:, a] = (fp - fm) / np.float32(2 * h)
-    return (g @ minv_t.T.astype(np.float32)).astype(np.float32)
+    return np.einsum("nk,jk->nj", g, minv_t.astype(np.float32)).astype(np.float32)  # g @ minv_t.T, no BLAS threads
 
 
 def extract_block(vox: np.ndarray, axis: int, k_range: tuple, u_range: tuple, v_range: tuple, *,

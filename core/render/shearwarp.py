@@ -47,7 +47,9 @@ import numpy as np
 import scipy.sparse as _sp
 
 from ..errors import GeometryError
-from .geometry import ClipRegion, ray_intervals
+from ..small_linalg import inv3
+from . import parallel
+from .geometry import ClipRegion, ray_intervals, rows_times
 from .modes import MIP, Average, Composite, MinIP, Mode, SampleContext, XRay
 from .sampling import extract_block
 
@@ -101,7 +103,7 @@ class ShearWarpPlan:
         a4 = volume.affine
         self.A = a4[:3, :3]
         self.origin = a4[:3, 3]
-        self.Minv = np.linalg.inv(self.A)
+        self.Minv = inv3(self.A)
         self.perspective = camera.perspective
         self.off = float(plane_offset)
         fwd = camera.forward
@@ -195,8 +197,8 @@ class ShearWarpPlan:
 
     def ref_hits(self, o_mm, d_mm):
         """Where LPS rays cross the reference plane, as (U, V) slice coordinates."""
-        oi = (np.asarray(o_mm) - self.origin) @ self.Minv.T
-        di = np.asarray(d_mm) @ self.Minv.T
+        oi = rows_times(np.asarray(o_mm) - self.origin, self.Minv.T)
+        di = rows_times(d_mm, self.Minv.T)
         ou, ov, op = oi[..., self.u], oi[..., self.v], oi[..., self.p]
         du, dv, dpp = di[..., self.u], di[..., self.v], di[..., self.p]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -219,10 +221,10 @@ class ShearWarpPlan:
             oo, dd = cam.rays(np.array([x0, x0 + 1.0, x0]), np.array([y0, y0, y0 + 1.0]))
             UU, VV = self.ref_hits(oo, dd)
             J = np.array([[UU[1] - UU[0], UU[2] - UU[0]], [VV[1] - VV[0], VV[2] - VV[0]]])
-            try:
-                Ji = np.linalg.inv(J)
-            except np.linalg.LinAlgError:
-                raise NotSupported("degenerate view for the intermediate image") from None
+            det = float(J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0])  # closed-form 2x2 inverse (see core.small_linalg)
+            if not math.isfinite(det) or abs(det) <= 1e-12 * float(np.max(np.abs(J))) ** 2:
+                raise NotSupported("degenerate view for the intermediate image")
+            Ji = np.array([[J[1, 1], -J[0, 1]], [-J[1, 0], J[0, 0]]]) / det
             hs.append((1.0 / (abs(Ji[0, 0]) + abs(Ji[1, 0])), 1.0 / (abs(Ji[0, 1]) + abs(Ji[1, 1]))))
         hu = min(x[0] for x in hs)
         hv = min(x[1] for x in hs)
@@ -365,7 +367,7 @@ class ShearWarpPlan:
             uvp[..., 2] = self.P_ref
             q_ijk = self._from_uvp(uvp)
             r = q_ijk - self.eye
-            r_mm = r @ self.A.T
+            r_mm = rows_times(r, self.A.T)
             nr = np.linalg.norm(r_mm, axis=-1, keepdims=True)
             d_ijk = r / nr
             o_ijk = np.broadcast_to(self.eye, d_ijk.shape)
@@ -394,7 +396,7 @@ class ShearWarpPlan:
             self.need_mask = bool(self.region.planes.shape[0]) or bool(np.any(depth <= 1e-6))
         self.frame_scale, self.frame = self.local_frame()
         if self.perspective:
-            self.view_local = (self.view_dir.reshape(-1, 3) @ self.frame).reshape(self.view_dir.shape).astype(np.float32)
+            self.view_local = rows_times(self.view_dir, self.frame).astype(np.float32)
         else:
             self.view_local = (self.frame.T @ self.view_dir).astype(np.float32)
         hit = t_out > t_in + 1e-9
@@ -1205,7 +1207,7 @@ class _Warp:
 def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion, interpolation: str = "linear",
                skipping: bool = True, bricks=None, beta: int | None = None, importance=None, labels=None,
                focus_labels=None, intermediate_scale: float | None = None, dense_fraction: float | None = None,
-               threads: int = 1, band_split: int = 1, progress=None):
+               threads: int = 1, processes: int | None = 1, band_split: int = 1, progress=None):
     """Render in slice order.  Returns ``(out, stats)`` like :func:`~.raycast.raycast`.
 
     Parameters
@@ -1216,6 +1218,8 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         active (None: decide by an operation-count model of the mode)
     threads : split the intermediate image into this many row bands rendered concurrently (numpy
         releases the GIL inside its array loops)
+    processes : split it into this many row bands rendered by forked processes instead (see
+        :mod:`.parallel`; overrides ``threads``; None: :func:`.parallel.choose_processes` decides)
     """
     t_start = time.perf_counter()
     nearest = interpolation == "nearest"
@@ -1232,46 +1236,22 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     stats.update(plan.describe())
     if _aligned_reduction(plan, vox, mode, nearest) and labels is None and importance is None:
         _run_aligned(plan, vox, mode, st, stats, threads=threads)
+        stats["processes"] = 1
     else:
         kw = dict(interpolation=interpolation, skipping=skipping, bricks=bricks, beta=beta, importance=importance,
                   labels=labels, focus_labels=focus_labels, dense_fraction=dense_fraction)
-        bands = _bands(plan, threads * band_split)
+        processes = parallel.choose_processes(processes, int(np.maximum(plan.me - plan.mf, 0).sum()))
+        if processes > 1:
+            bands = _bands(plan, processes)
+        else:
+            bands = _bands(plan, threads * band_split)
         if len(bands) == 1:
             _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
         else:
-            from concurrent.futures import ThreadPoolExecutor
-
-            jobs = []
-            with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
-                T_ = plan.tile
-                for n, (a_lo, a_hi) in enumerate(bands):
-                    h_lo = T_ if a_lo > 0 else 0
-                    h_hi = T_ if a_hi < plan.NA else 0
-                    sub_plan = plan.band(a_lo, a_hi, h_lo, h_hi)
-                    sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
-                    sub_stats = {k: 0 for k in ("samples", "samples_skipped", "samples_terminated",
-                                                "rays_terminated_early", "samples_brute_force",
-                                                "samples_interpolated", "slabs", "slabs_skipped", "dense_slabs",
-                                                "compact_slabs")}
-                    prog = progress if n == 0 else None
-                    jobs.append((pool.submit(_run_slabs, sub_plan, volume, mode, sub_st, sub_stats, progress=prog,
-                                             **kw), sub_stats, a_lo - h_lo, a_hi + h_hi))
-                for fut, sub_stats, a_lo, a_hi in jobs:
-                    fut.result()
-            fm = None
-            for fut, sub_stats, a_lo, a_hi in jobs:
-                for k, val in sub_stats.items():
-                    if k == "focus_mask_int":
-                        if fm is None:
-                            fm = np.zeros((plan.NA, plan.NB), bool)
-                        fm[a_lo:a_hi] |= val
-                    elif isinstance(val, (int, np.integer)):
-                        stats[k] = stats.get(k, 0) + int(val)
-            if fm is not None:
-                stats["focus_mask_int"] = fm
-            stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"]
-                                             - stats["samples_skipped"] - stats["samples_terminated"])
-        stats["threads"] = len(bands)
+            _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
+                       processes=processes > 1, threads=threads)
+        stats["threads"] = 1 if processes > 1 else len(bands)
+        stats["processes"] = len(bands) if processes > 1 else 1
     res = mode.finish(st)
     a, b = plan.final_coords()
     warp = _Warp(plan.NA, plan.NB, a, b)
@@ -1295,6 +1275,73 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     stats["engine"] = "shearwarp"
     stats["step_mm"] = float(plan.step_mm) if plan.step_mm is not None else float(step_mm)
     return out, stats
+
+
+_BAND_STATS = ("samples", "samples_skipped", "samples_terminated", "rays_terminated_early", "samples_brute_force",
+               "samples_interpolated", "slabs", "slabs_skipped", "dense_slabs", "compact_slabs")
+
+
+def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes: bool, threads: int):
+    """Render row bands of the intermediate image concurrently: threads, or forked processes.
+
+    Each band carries one halo tile on each inner side (no samples, resampling margins only).  Thread
+    bands write straight into ``st``; a process band writes its own rows into shared buffers, which
+    are copied into ``st`` after every band is done (the first band runs in this process).
+    """
+    T_ = plan.tile
+    jobs = []
+    for n, (a_lo, a_hi) in enumerate(bands):
+        h_lo = T_ if a_lo > 0 else 0
+        h_hi = T_ if a_hi < plan.NA else 0
+        sub_plan = plan.band(a_lo, a_hi, h_lo, h_hi)
+        sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
+        sub_stats = {k: 0 for k in _BAND_STATS}
+        prog = progress if n == 0 else None
+        out = None
+        if processes and n > 0:
+            out = {k: parallel.shared_empty((a_hi - a_lo,) + v.shape[1:], v.dtype) for k, v in st.items()}
+        jobs.append(dict(args=(sub_plan, volume, mode, sub_st, sub_stats), prog=prog, rows=(a_lo, a_hi),
+                         halo=h_lo, out=out, stats=sub_stats))
+
+    def call(job):
+        _run_slabs(*job["args"], progress=job["prog"], **kw)
+        if job["out"] is not None:
+            a_lo, a_hi = job["rows"]
+            sub_st = job["args"][3]
+            for k, arr in job["out"].items():
+                arr[...] = sub_st[k][job["halo"]:job["halo"] + (a_hi - a_lo)]
+        return job["stats"]
+
+    if processes:
+        results = parallel.run_forked([(lambda j=j: call(j)) for j in jobs])
+        for job, res in zip(jobs, results):
+            job["stats"] = res
+            if job["out"] is not None:
+                a_lo, a_hi = job["rows"]
+                for k, arr in job["out"].items():
+                    st[k][a_lo:a_hi] = arr
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+            futs = [pool.submit(call, j) for j in jobs]
+            for fut in futs:
+                fut.result()
+    fm = None
+    for job in jobs:
+        a_lo, a_hi = job["rows"]
+        lo, hi = a_lo - job["halo"], a_hi + (plan.tile if a_hi < plan.NA else 0)
+        for k, val in job["stats"].items():
+            if k == "focus_mask_int":
+                if fm is None:
+                    fm = np.zeros((plan.NA, plan.NB), bool)
+                fm[lo:hi] |= val
+            elif isinstance(val, (int, np.integer)):
+                stats[k] = stats.get(k, 0) + int(val)
+    if fm is not None:
+        stats["focus_mask_int"] = fm
+    stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"]
+                                     - stats["samples_skipped"] - stats["samples_terminated"])
 
 
 def _bands(plan, threads: int):

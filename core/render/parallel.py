@@ -1,0 +1,159 @@
+"""Work split over forked worker processes, results returned through shared memory.
+
+Why processes: the slice-order engine is a long chain of numpy calls on plane-sized arrays.  Two
+threads in one process measured 0.8-1.0x the speed of one on the 2-core bench machine (each
+thread's CPU time grew 1.6x when both ran: the interpreter lock and per-call overhead between the
+array loops), while two processes rendering side by side each kept their solo speed for MIP.
+
+Why fork: a child made by ``fork`` shares the parent's memory copy-on-write, so the volume (often
+hundreds of megabytes) is neither copied nor pickled, and nothing is imported again.  Only the
+children's results travel: arrays through anonymous shared mappings made before the fork
+(:func:`shared_empty`), small values pickled through a pipe.
+
+:func:`fork_available` says where this is offered: Linux only (macOS system frameworks are not
+fork-safe).  :func:`choose_processes` does not fork automatically inside Blender, whose process
+runs native threads of its own.
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import pickle
+import signal
+import sys
+import traceback
+
+import numpy as np
+
+__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkerError",
+           "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES"]
+
+#: most worker processes chosen automatically (each band repeats the per-plane work that does not
+#: shrink with it: on the bench machine one of two bands cost 0.6-0.7x the whole image)
+AUTO_MAX_PROCESSES = 2
+#: renders with fewer brute-force samples stay in one process (forking costs a few milliseconds)
+AUTO_MIN_SAMPLES = 4_000_000
+
+
+class WorkerError(RuntimeError):
+    """A forked worker failed: the message carries its exception and traceback."""
+
+
+def fork_available() -> bool:
+    """True where :func:`run_forked` may fork: Linux with ``os.fork``."""
+    return sys.platform.startswith("linux") and hasattr(os, "fork")
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - platforms without affinity
+        return os.cpu_count() or 1
+
+
+def choose_processes(requested, samples: int) -> int:
+    """How many worker processes a render of ``samples`` brute-force samples uses.
+
+    ``requested`` None: automatic, :data:`AUTO_MAX_PROCESSES` at most and no more than the CPUs this
+    process may use, on renders of at least :data:`AUTO_MIN_SAMPLES`, and never inside Blender (its
+    process runs native threads of its own; asking for processes explicitly still forks there).
+    An explicit number is kept where :func:`fork_available`, else 1.
+    """
+    if requested is None:
+        if not fork_available() or "bpy" in sys.modules or samples < AUTO_MIN_SAMPLES:
+            return 1
+        return max(1, min(AUTO_MAX_PROCESSES, _cpu_count()))
+    n = int(requested)
+    if n < 1:
+        raise ValueError(f"processes must be at least 1, got {n}")
+    return n if (n == 1 or fork_available()) else 1
+
+
+def shared_empty(shape, dtype=np.float32) -> np.ndarray:
+    """An uninitialised array in an anonymous shared mapping: a forked child's writes reach the parent."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    buf = mmap.mmap(-1, max(n, 1), flags=mmap.MAP_SHARED | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64))).reshape(shape)
+
+
+def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked child (coverage does not follow)
+    status = 0
+    try:
+        payload = pickle.dumps(("ok", job()), protocol=pickle.HIGHEST_PROTOCOL)
+    except BaseException as exc:  # noqa: BLE001 - every failure is sent to the parent, which raises it
+        status = 1
+        payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+    try:
+        with os.fdopen(wfd, "wb") as f:
+            f.write(payload)
+    finally:
+        os._exit(status)
+
+
+def _collect(pid: int, rfd: int, *, kill: bool):
+    """Read one child's pickled reply and reap it; ``kill``: stop it first (the parent failed)."""
+    if kill:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    with os.fdopen(rfd, "rb") as f:
+        data = f.read()
+    _, status = os.waitpid(pid, 0)
+    if kill:
+        return None
+    if not data:
+        if os.WIFSIGNALED(status):
+            raise WorkerError(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
+        raise WorkerError(f"render worker process {pid} exited with status {os.waitstatus_to_exitcode(status)} "
+                          "and no reply")
+    reply = pickle.loads(data)
+    if reply[0] == "ok":
+        return reply[1]
+    raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
+
+
+def run_forked(jobs):
+    """Run zero-argument callables at once: the first here, each other one in a forked child.
+
+    Returns their return values in order (children's values are pickled back, so keep them small;
+    arrays go into :func:`shared_empty` buffers made before the call).  A child's exception is raised
+    here as :class:`WorkerError` with the child's traceback; if the parent's own job raises, the
+    children are killed and reaped before the exception propagates.
+    """
+    jobs = list(jobs)
+    if not jobs:
+        return []
+    if len(jobs) > 1 and not hasattr(os, "fork"):
+        raise WorkerError("this platform cannot fork worker processes")
+    # buffered output would otherwise be written twice (by the parent and by nobody: children use _exit)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    children = []
+    try:
+        for job in jobs[1:]:
+            rfd, wfd = os.pipe()
+            pid = os.fork()
+            if pid == 0:  # pragma: no cover - child
+                os.close(rfd)
+                _child(job, wfd)
+            os.close(wfd)
+            children.append((pid, rfd))
+        first = jobs[0]()
+    except BaseException:
+        for pid, rfd in children:
+            _collect(pid, rfd, kill=True)
+        raise
+    results = [first]
+    error = None
+    for pid, rfd in children:
+        try:
+            results.append(_collect(pid, rfd, kill=False))
+        except WorkerError as exc:  # reap every child before raising the first failure
+            error = error or exc
+            results.append(None)
+    if error is not None:
+        raise error
+    return results

@@ -1,0 +1,212 @@
+"""Forked worker processes of the slice-order engine, and the BLAS-free small linear algebra.
+
+Every forked render must give the image of the one-process render: the bands are independent
+rays, so only summation order may differ.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from _render_helpers import blob_volume, ramp_classifier
+from voxel_voyage.core.errors import ValidationError
+from voxel_voyage.core.render import Importance, render, view_camera
+from voxel_voyage.core.render import parallel
+from voxel_voyage.core.render.geometry import rows_dot, rows_times
+from voxel_voyage.core.small_linalg import inv3
+
+needs_fork = pytest.mark.skipif(not parallel.fork_available(), reason="forked workers need Linux (os.fork)")
+
+
+@pytest.fixture(scope="module")
+def colon():
+    from voxel_voyage.core.phantom import colon_phantom
+
+    return colon_phantom(size=64, seed=1)
+
+
+# ----------------------------------------------------------------------------- renders
+@needs_fork
+@pytest.mark.parametrize("mode", ["mip", "minip", "xray", "average", "dvr", "iso", "contour"])
+def test_two_processes_give_the_image_of_one(mode):
+    vol = blob_volume(dtype=np.float32)
+    cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=48)
+    kw = dict(mode=mode, tf=cls if mode in ("dvr", "iso", "contour") else None, step_mm=0.5)
+    one = render(vol, camera=cam, processes=1, **kw)
+    two = render(vol, camera=cam, processes=2, **kw)
+    assert one.stats["processes"] == 1
+    assert two.stats["processes"] == 2
+    np.testing.assert_allclose(two.image, one.image, atol=2e-6)
+    assert two.stats["samples_brute_force"] == one.stats["samples_brute_force"]
+    for key in one.extras:
+        np.testing.assert_allclose(two.extras[key], one.extras[key], atol=2e-6)
+
+
+@needs_fork
+def test_forked_bands_on_the_phantom_with_effort_control(colon):
+    vol, truth = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    for kw in (dict(mode="dvr", tf="CT-Colon-Wall"), dict(mode="dvr", tf="CT-Bone", shading="post", beta=4),
+               dict(mode="mip", skipping=True), dict(mode="dvr", tf="CT-Bone", perspective=True)):
+        kw = dict(kw)
+        c = cam
+        if kw.pop("perspective", False):
+            c = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64, perspective=True, fov_deg=30)
+        one = render(vol, camera=c, step_mm=1.0, processes=1, **kw)
+        four = render(vol, camera=c, step_mm=1.0, processes=4, **kw)
+        assert four.stats["processes"] >= 2
+        np.testing.assert_allclose(four.image, one.image, atol=2e-6)
+        for key in ("samples_brute_force", "samples", "samples_skipped", "rays_terminated_early"):
+            assert four.stats[key] >= 0
+        assert four.stats["samples_brute_force"] == one.stats["samples_brute_force"]
+    # importance: the focus mask comes back from the children too
+    imp = Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4)
+    one = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=1)
+    two = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=2)
+    np.testing.assert_allclose(two.image, one.image, atol=2e-6)
+    np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
+
+
+def test_processes_is_validated_and_chosen():
+    vol = blob_volume(dtype=np.float32)
+    cam = view_camera(vol, view="ap", size=24)
+    with pytest.raises(ValidationError, match="processes"):
+        render(vol, camera=cam, mode="mip", processes=0)
+    # automatic: a small render stays in this process
+    assert render(vol, camera=cam, mode="mip").stats["processes"] == 1
+    assert parallel.choose_processes(None, 10) == 1
+    assert parallel.choose_processes(1, 10 ** 9) == 1
+    with pytest.raises(ValueError):
+        parallel.choose_processes(0, 10)
+
+
+def test_automatic_choice_forks_large_renders_only_where_safe(monkeypatch):
+    big = parallel.AUTO_MIN_SAMPLES
+    monkeypatch.delitem(sys.modules, "bpy", raising=False)
+    monkeypatch.setattr(parallel, "fork_available", lambda: True)
+    monkeypatch.setattr(parallel, "_cpu_count", lambda: 8)
+    assert parallel.choose_processes(None, big) == parallel.AUTO_MAX_PROCESSES
+    assert parallel.choose_processes(None, big - 1) == 1
+    monkeypatch.setattr(parallel, "_cpu_count", lambda: 1)
+    assert parallel.choose_processes(None, big) == 1
+    monkeypatch.setattr(parallel, "_cpu_count", lambda: 8)
+    monkeypatch.setitem(sys.modules, "bpy", object())  # inside Blender: never automatically
+    assert parallel.choose_processes(None, big) == 1
+    assert parallel.choose_processes(3, big) == 3  # asked for explicitly
+    monkeypatch.setattr(parallel, "fork_available", lambda: False)
+    assert parallel.choose_processes(3, big) == 1
+
+
+def test_where_fork_is_unavailable_an_explicit_count_renders_in_one_process(monkeypatch):
+    monkeypatch.setattr(parallel, "fork_available", lambda: False)
+    vol = blob_volume(dtype=np.float32)
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=48)
+    r = render(vol, camera=cam, mode="mip", processes=2, step_mm=0.5)
+    assert r.stats["processes"] == 1
+
+
+# ----------------------------------------------------------------------------- run_forked
+@needs_fork
+def test_run_forked_returns_values_and_shared_arrays_in_order():
+    bufs = [parallel.shared_empty((3, 4), np.float32) for _ in range(3)]
+
+    def job(n):
+        def f():
+            bufs[n][...] = n + 1
+            return {"n": n, "pid": os.getpid()}
+        return f
+
+    out = parallel.run_forked([job(n) for n in range(3)])
+    assert [o["n"] for o in out] == [0, 1, 2]
+    assert out[0]["pid"] == os.getpid() and len({o["pid"] for o in out}) == 3
+    for n, b in enumerate(bufs):
+        assert np.all(b == n + 1)
+    assert parallel.run_forked([]) == []
+
+
+@needs_fork
+def test_a_failing_child_raises_its_error_with_its_traceback_here():
+    def bad():
+        raise ValueError("band 1 broke")
+
+    with pytest.raises(parallel.WorkerError, match="ValueError: band 1 broke") as info:
+        parallel.run_forked([lambda: 1, bad, lambda: 3])
+    assert "Traceback" in str(info.value)
+    _assert_no_children_left()
+
+
+@needs_fork
+def test_a_killed_child_is_reported_by_its_signal():
+    def die():
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    with pytest.raises(parallel.WorkerError, match="signal 9"):
+        parallel.run_forked([lambda: 0, die])
+    _assert_no_children_left()
+
+
+@needs_fork
+def test_when_the_parent_job_fails_the_children_are_stopped_and_reaped():
+    import time
+
+    def slow():
+        time.sleep(30)
+        return 1
+
+    def bad():
+        raise KeyError("parent band")
+
+    t0 = time.perf_counter()
+    with pytest.raises(KeyError, match="parent band"):
+        parallel.run_forked([bad, slow, slow])
+    assert time.perf_counter() - t0 < 10
+    _assert_no_children_left()
+
+
+def _assert_no_children_left():
+    with pytest.raises(ChildProcessError):
+        os.waitpid(-1, os.WNOHANG)
+
+
+# ----------------------------------------------------------------------------- small linear algebra
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3, allow_nan=False), min_size=9, max_size=9))
+def test_inv3_agrees_with_numpy(vals):
+    m = np.array(vals).reshape(3, 3)
+    try:
+        ref = np.linalg.inv(m)
+        cond = np.linalg.cond(m)
+    except np.linalg.LinAlgError:
+        ref, cond = None, np.inf
+    if not np.isfinite(cond) or cond > 1e8:
+        return  # near-singular: either may refuse, neither result is meaningful
+    np.testing.assert_allclose(inv3(m) @ m, np.eye(3), atol=1e-6 * cond)
+    np.testing.assert_allclose(inv3(m), ref, rtol=1e-6, atol=1e-9 * cond * np.abs(ref).max())
+
+
+def test_inv3_refuses_singular_and_misshapen_matrices():
+    with pytest.raises(np.linalg.LinAlgError):
+        inv3(np.zeros((3, 3)))
+    with pytest.raises(np.linalg.LinAlgError):
+        inv3([[1, 2, 3], [2, 4, 6], [0, 0, 1]])
+    with pytest.raises(ValueError):
+        inv3(np.eye(2))
+    a = np.diag([0.7, 0.7, 2.5]) @ np.array([[0.0, 1, 0], [-1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(inv3(a), np.linalg.inv(a), rtol=1e-12)
+
+
+def test_rows_products_equal_matmul():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 7, 3))
+    m = rng.normal(size=(3, 3))
+    v = rng.normal(size=3)
+    np.testing.assert_allclose(rows_times(x, m), x @ m, rtol=1e-12)
+    np.testing.assert_allclose(rows_dot(x, v), x @ v, rtol=1e-12)
