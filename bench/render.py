@@ -14,9 +14,11 @@ plots ``docs/img/render_*.png``:
 1. Targets: axis-aligned MIP vs one ``np.max`` pass; oblique MIP at 0.5 mm,
    composite and shaded composite DVR vs ``vtkFixedPointVolumeRayCastMapper``
    (2 threads, auto-adjust off, same view, image size and sample
-   distance): time ratio (best of N wall-clock runs, CPU time too) and image
-   difference; early termination + skipping sample reduction with
-   CT-Colon-Wall.
+   distance): time ratio (best of N wall-clock runs, CPU time too, children's
+   included) and image difference; ours renders with its default, two forked
+   row bands on this machine (``--processes``), and is also timed in one
+   process in the same run; early termination + skipping sample reduction
+   with CT-Colon-Wall.
 2. Step size vs RMS error against a fine-step reference (the ray caster at
    1/8 mm with exact path coverage) vs time, per mode, with and without
    early termination and skipping.
@@ -123,16 +125,22 @@ def vtk_render(vol: Volume, cam, *, blend: str, tf, shade: bool, step_mm: float,
 
 
 # ----------------------------------------------------------------------------- helpers
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its reaped children (forked render workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def best_of(fn, repeats: int):
     best = None
     out = None
     cpu_best = None
     for _ in range(repeats):
-        c0 = time.process_time()
+        c0 = _cpu_seconds()
         t0 = time.perf_counter()
         out = fn()
         dt = time.perf_counter() - t0
-        dc = time.process_time() - c0
+        dc = _cpu_seconds() - c0
         if best is None or dt < best:
             best, cpu_best = dt, dc
     return out, best, cpu_best
@@ -170,7 +178,8 @@ def md_table(rows, cols) -> str:
 
 # ----------------------------------------------------------------------------- 1. targets
 def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, threads: int = 1,
-            compare_threads: int | None = 2, vtk_one_thread: bool = False) -> list:
+            processes: int | None = None, compare_threads: int | None = None, compare_one_process: bool = True,
+            vtk_one_thread: bool = False) -> list:
     rows = []
     obl = dict(view=None, azimuth_deg=30, elevation_deg=20)
     cam_ap = view_camera(vol, view="ap", size=size)
@@ -194,13 +203,19 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
     for name, kw, blend, tfname, shade, target in cases:
         cam = cam_ap if name.startswith("AP") else cam_obl
         tf = load_preset(tfname)
-        res, t, c = best_of(lambda: render(vol, camera=cam, threads=threads, **kw), repeats)
+        res, t, c = best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), repeats)
         row = {"volume": label, "case": name, "ours_s": f"{t:.3f}", "ours_cpu_s": f"{c:.3f}", "threads": threads,
+               "processes": res.stats.get("processes", 1),
                "samples": res.stats["samples"], "samples_skipped": res.stats["samples_skipped"],
                "rays_terminated_early": res.stats["rays_terminated_early"]}
+        if compare_one_process and res.stats.get("processes", 1) > 1:
+            # the same render in one process, in the same run: what the forked bands buy on this machine
+            _, t_one, _ = best_of(lambda: render(vol, camera=cam, threads=threads, processes=1, **kw), repeats)
+            row["ours_1_process_s"] = f"{t_one:.3f}"
         if compare_threads and compare_threads != threads:
             # the same render on more row bands, in the same run: what threads buy on this machine
-            _, t_more, _ = best_of(lambda: render(vol, camera=cam, threads=compare_threads, **kw), repeats)
+            _, t_more, _ = best_of(lambda: render(vol, camera=cam, threads=compare_threads, processes=1, **kw),
+                                   repeats)
             row[f"ours_{compare_threads}_threads_s"] = f"{t_more:.3f}"
         if use_vtk:
             v = vtk_render(vol, cam, blend=blend, tf=tf, shade=shade, step_mm=kw["step_mm"], repeats=repeats)
@@ -419,9 +434,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1, help="threads of ours in the target rows (default 1)")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="forked worker processes of ours in the target rows (default: automatic, 2 here)")
+    ap.add_argument("--no-one-process", action="store_true",
+                    help="do not also time ours in one process in the same run")
     ap.add_argument("--vtk-one-thread", action="store_true", help="also time VTK on one thread in the same run")
-    ap.add_argument("--compare-threads", type=int, default=2,
-                    help="also time ours with this many threads in the same run (0: no)")
+    ap.add_argument("--compare-threads", type=int, default=0,
+                    help="also time ours in one process on this many threads in the same run (0: no)")
     ap.add_argument("--plots", default=str(REPO / "docs" / "img"))
     ap.add_argument("--json", default=str(OUT / "render.json"), help="where the results go")
     ap.add_argument("--replot", metavar="JSON", default=None, help="only redraw the plots from a results file")
@@ -436,7 +455,8 @@ def main(argv=None) -> int:
     print(f"colon phantom {vol.shape} {vol.spacing_mm} mm, images {size}^2, VTK {'on' if use_vtk else 'off'}",
           flush=True)
     result = {"machine": {"cpus": os.cpu_count(), "load_avg": os.getloadavg()}, "size": size}
-    tkw = dict(threads=args.threads, compare_threads=args.compare_threads or None, vtk_one_thread=args.vtk_one_thread)
+    tkw = dict(threads=args.threads, processes=args.processes, compare_threads=args.compare_threads or None,
+               compare_one_process=not args.no_one_process, vtk_one_thread=args.vtk_one_thread)
     result["targets"] = targets(vol, size=size, repeats=args.repeats, use_vtk=use_vtk, label="colon phantom", **tkw)
     chest = None if args.no_chest else chest_volume()
     if chest is not None:
@@ -453,7 +473,9 @@ def main(argv=None) -> int:
     tmp = jpath.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     os.replace(tmp, jpath)
-    cols = ["volume", "case", "ours_s", "ours_cpu_s", f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio", "ref_1_thread_s", "ratio_vs_1_thread",
+    cols = ["volume", "case", "processes", "ours_s", "ours_cpu_s", "ours_1_process_s",
+            f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
+            "ref_1_thread_s", "ratio_vs_1_thread",
             "cpu_ratio", "target", "met",
             "image_rms_vs_vtk", "samples", "samples_brute_force", "reduction", "max_pixel_change"]
     print("\n## Targets\n")

@@ -734,6 +734,61 @@ def _resample_sparse_t(blk: _Block, P: float, apu, apv):
     return np.asarray(Wv @ X[:, c0:c1].T)  # (nb, na), C order
 
 
+def _spmm_kernel():
+    """scipy's C kernel behind ``csr_matrix @ dense`` (``csr_matvecs``), or None.
+
+    Building a ``csr_matrix`` costs more Python time (format checks, index dtype choice) than a
+    plane's product once the plane is small, and a band of the image pays it on every batch of
+    planes.  The kernel is private scipy API, so it is used only after it reproduced the public
+    product on a small case; otherwise (another scipy) the public product runs.
+    """
+    try:
+        from scipy.sparse import _sparsetools
+
+        fn = _sparsetools.csr_matvecs
+        rng = np.random.default_rng(0)
+        dense = rng.random((5, 3)).astype(np.float32)
+        ip = np.arange(0, 9, 2, dtype=np.int32)
+        ix = np.array([0, 1, 1, 2, 3, 4, 0, 4], np.int32)
+        dt = rng.random(8).astype(np.float32)
+        ref = _sp.csr_matrix((dt, ix, ip), shape=(4, 5)) @ dense
+        out = np.zeros((4, 3), np.float32)
+        fn(4, 5, 3, ip, ix, dt, dense.ravel(), out.ravel())
+        if np.allclose(out, ref, rtol=1e-6, atol=0):
+            return fn
+    except (ImportError, AttributeError, TypeError, ValueError):  # another scipy: use the public product
+        pass
+    return None
+
+
+_SPMM = _spmm_kernel()
+
+
+def _csr_times(indptr, indices, data, n_cols: int, dense: np.ndarray) -> np.ndarray:
+    """``csr_matrix((data, indices, indptr), (len(indptr) - 1, n_cols)) @ dense`` as float32 (rows, k)."""
+    n_rows = indptr.size - 1
+    if _SPMM is None:
+        return np.asarray(_sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols)) @ dense)
+    dense = np.ascontiguousarray(dense, dtype=np.float32)
+    out = np.zeros((n_rows, dense.shape[1]), np.float32)
+    _SPMM(n_rows, n_cols, dense.shape[1], indptr, indices, data, dense.ravel(), out.ravel())
+    return out
+
+
+_INDPTR = {}
+
+
+def _indptr(n_rows: int, per_row: int) -> np.ndarray:
+    key = (n_rows, per_row)
+    arr = _INDPTR.get(key)
+    if arr is None:
+        if len(_INDPTR) > 64:
+            _INDPTR.clear()
+        arr = np.arange(0, per_row * n_rows + 1, per_row, dtype=np.int32)
+        _INDPTR[key] = arr
+    return arr
+
+
 def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     """Planes ``ms`` over ``rect`` = (a0, a1, b0, b1) at once, transposed: C-order (len(ms), nb, na).
 
@@ -751,37 +806,29 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     nk, nu, nv = data.shape
     n_p = blk.n_p
     q = len(ms)
-    a_idx = np.arange(a0, a1)
-    b_idx = np.arange(b0, b1)
-    iu = np.empty((q, na), np.int32)
-    fu = np.empty((q, na), np.float32)
-    iv = np.empty((q, nb), np.int32)
-    fv = np.empty((q, nb), np.float32)
-    kk = np.empty((q, 1), np.int32)
-    ff = np.empty((q, 1), np.float32)
-    for n, m in enumerate(ms):
-        P = float(plan.P_of(m))
-        ou, su, ov, sv = plan.plane_map(P)
-        if _as_fraction(su, max_den=1) is not None or _as_fraction(sv, max_den=1) is not None:
-            return None
-        xs = ou + su * a_idx
-        fl = np.floor(xs)
-        iu[n] = np.clip(fl.astype(np.intp) - blk.u0, 0, nu - 2)
-        fu[n] = xs - fl
-        xs = ov + sv * b_idx
-        fl = np.floor(xs)
-        iv[n] = np.clip(fl.astype(np.intp) - blk.v0, 0, nv - 2)
-        fv[n] = xs - fl
-        Pc = min(max(P, 0.0), n_p - 1.0)
-        i = int(math.floor(Pc))
-        f = Pc - i
-        if i + 1 > n_p - 1:
-            i, f = n_p - 2, 1.0
-        k = i - blk.k0
-        if k < 0 or k + 2 > nk or i < 0:
-            return None
-        kk[n] = k
-        ff[n] = f
+    # parallel projection: every plane has the same scales, offsets affine in the plane index
+    P = plan.P_of(np.asarray(ms, dtype=np.float64))
+    ou, su, ov, sv = plan.plane_map(P)
+    if _as_fraction(su, max_den=1) is not None or _as_fraction(sv, max_den=1) is not None:
+        return None
+    Pc = np.clip(P, 0.0, n_p - 1.0)
+    i = np.floor(Pc)
+    ff = Pc - i
+    last = i + 1 > n_p - 1
+    i = np.where(last, n_p - 2, i).astype(np.intp)
+    ff = np.where(last, 1.0, ff)
+    kk = i - blk.k0
+    if np.any(i < 0) or np.any(kk < 0) or np.any(kk + 2 > nk):
+        return None
+    xs = np.asarray(ou)[:, None] + su * np.arange(a0, a1, dtype=np.float64)[None, :]
+    fl = np.floor(xs)
+    fu = (xs - fl).astype(np.float32)
+    iu = np.clip(fl.astype(np.intp) - blk.u0, 0, nu - 2).astype(np.int32)
+    xs = np.asarray(ov)[:, None] + sv * np.arange(b0, b1, dtype=np.float64)[None, :]
+    fl = np.floor(xs)
+    fv = (xs - fl).astype(np.float32)
+    iv = np.clip(fl.astype(np.intp) - blk.v0, 0, nv - 2).astype(np.int32)
+    ff = ff.astype(np.float32)[:, None]
     g = np.float32(1.0) - ff
     gu = np.float32(1.0) - fu
     w = np.empty((q, na, 4), np.float32)
@@ -790,13 +837,11 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     np.multiply(gu, ff, out=w[..., 2])
     np.multiply(fu, ff, out=w[..., 3])
     cols = np.empty((q, na, 4), np.int32)
-    np.add(iu, kk * np.int32(nu), out=cols[..., 0])
+    np.add(iu, (kk.astype(np.int32) * np.int32(nu))[:, None], out=cols[..., 0])
     np.add(cols[..., 0], 1, out=cols[..., 1])
     np.add(cols[..., 0], nu, out=cols[..., 2])
     np.add(cols[..., 0], nu + 1, out=cols[..., 3])
-    Wu = _sp.csr_matrix((w.reshape(-1), cols.reshape(-1), np.arange(0, 4 * q * na + 1, 4, dtype=np.int32)),
-                        shape=(q * na, nk * nu))
-    X = Wu @ data.reshape(nk * nu, nv)  # (q na, nv)
+    X = _csr_times(_indptr(q * na, 4), cols.reshape(-1), w.reshape(-1), nk * nu, data.reshape(nk * nu, nv))
     c0 = int(iv.min())
     c1 = int(iv.max()) + 2
     nc = c1 - c0
@@ -807,9 +852,8 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     cv = np.empty((q, nb, 2), np.int32)
     np.add(iv, (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None], out=cv[..., 0])
     np.add(cv[..., 0], 1, out=cv[..., 1])
-    Wv = _sp.csr_matrix((wv.reshape(-1), cv.reshape(-1), np.arange(0, 2 * q * nb + 1, 2, dtype=np.int32)),
-                        shape=(q * nb, q * nc))
-    return np.asarray(Wv @ Xt.reshape(q * nc, na)).reshape(q, nb, na)
+    return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), wv.reshape(-1), q * nc,
+                      Xt.reshape(q * nc, na)).reshape(q, nb, na)
 
 
 def _resample_t(plan: ShearWarpPlan, blk: _Block, m: int, rect):
