@@ -932,9 +932,11 @@ class _PlaneContext(SampleContext):
     """
 
     def __init__(self, plan, G, Rp, R, Rn, scale_u, scale_v, depth_c, km=1, dense=None, rel=None, pix=None,
-                 transposed: bool = False):
+                 transposed: bool = False, state_transposed: bool = False):
         self.plan = plan
         self.transposed = bool(transposed)  # planes are (nb, na): a runs along the rows' contiguous axis
+        # the samples themselves are laid out (b, a) like the planes: dense=(w_s, b offset, a offset, -, -)
+        self.state_transposed = bool(state_transposed)
         self.G = G
         self.Rp, self.R, self.Rn = Rp, R, Rn
         self.su = np.float32(scale_u)
@@ -954,13 +956,15 @@ class _PlaneContext(SampleContext):
             return self._rel[sel]
         w_s, r_off, c_off, _, _ = self._dense
         r, c = np.divmod(sel, w_s)
-        if self.transposed:
+        if self.transposed and not self.state_transposed:
             return (c + c_off) * self.R.shape[1] + (r + r_off)
         return (r + r_off) * self.R.shape[1] + (c + c_off)
 
     def _p_index(self, sel):
         if self._dense is None:
             return self._pix[sel]
+        if self.state_transposed:
+            raise NotImplementedError("per-ray lookups need the (a, b) layout (parallel rays only here)")
         w_s, _, _, a0, b0 = self._dense
         r, c = np.divmod(sel, w_s)
         return (r + a0) * self.plan.NB + (c + b0)
@@ -1768,6 +1772,9 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
     mf, me = plan.mf, plan.me
     is_par = not plan.perspective
     tr = getattr(plane, "transposed", False)  # planes (nb, na): samples are views of their transpose
+    if tr and is_par and needs_grad and not needs_prev and lblk is None and not plan.need_mask:
+        _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect)
+        return
     prev_rect = plan.valid_rect(m0 - 1)
     for m in range(m0, m1):
         vr = plan.valid_rect(m)
@@ -1812,6 +1819,37 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += n_valid
         prev_rect = vr
+
+
+def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect):
+    """:func:`_dense_slab` for gradient modes on transposed planes, in a transposed copy of the state.
+
+    The samples of a plane are then a row block of the (nb, na) plane and the state rows match them,
+    so classification, gradients (indexed in the same layout) and compositing run on contiguous rows
+    instead of transposed views; the state is copied back once per slab.
+    """
+    ra0, ra1, rb0, rb1 = rect
+    ca0, ca1, cb0, cb1 = crect
+    acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
+    length = np.float32(plan.delta)
+    for m in range(m0, m1):
+        vr = plan.valid_rect(m)
+        a0, a1 = max(vr[0], ca0), min(vr[1], ca1)
+        b0, b1 = max(vr[2], cb0), min(vr[3], cb1)
+        if a1 <= a0 or b1 <= b0:
+            continue
+        R = plane(m)
+        v = R[b0 - rb0:b1 - rb0, a0 - ra0:a1 - ra0]
+        s_loc = {k: arr[b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0] for k, arr in acc_t.items()}
+        Rp = plane(m - km)
+        Rn = plane(m + km)
+        ou, su, ov, sv = plan.plane_map(float(plan.P_of(m)))
+        ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
+                            dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True)
+        mode.sample(s_loc, v, length, ctx)
+        stats["samples"] += (a1 - a0) * (b1 - b0)
+    for k, arr in st.items():
+        arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k], 0, 1)
 
 
 #: planes resampled per call by :func:`_dense_transposed_slab` (1: one at a time)
