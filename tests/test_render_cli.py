@@ -53,6 +53,21 @@ def test_render_options(tmp_path, volume_npz, capsys):
         assert main(["render", str(volume_npz), "--view", view, "--size", "16", "--out", str(out)]) == 0
 
 
+def test_render_processes_option(tmp_path, volume_npz, capsys):
+    from voxel_voyage.core.render.parallel import fork_available
+
+    out = tmp_path / "p.png"
+    npy1, npy2 = tmp_path / "one.npy", tmp_path / "two.npy"
+    base = ["render", str(volume_npz), "--mode", "dvr", "--azimuth", "20", "--elevation", "10", "--size", "48",
+            "--step", "0.5", "--out", str(out), "--json"]
+    assert main(base + ["--processes", "1", "--out-npy", str(npy1)]) == 0
+    assert json.loads(capsys.readouterr().out)["processes"] == 1
+    assert main(base + ["--processes", "2", "--out-npy", str(npy2)]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["processes"] == (2 if fork_available() else 1)
+    np.testing.assert_allclose(np.load(npy2), np.load(npy1), atol=2e-6)
+
+
 @pytest.mark.parametrize("argv,needle", [
     (["--preset", "No-Such-Preset"], "preset"),
     (["--view", "ap", "--azimuth", "10"], "either --view"),
