@@ -44,10 +44,10 @@ def test_two_processes_give_the_image_of_one(mode):
     two = render(vol, camera=cam, processes=2, **kw)
     assert one.stats["processes"] == 1
     assert two.stats["processes"] == 2
-    np.testing.assert_allclose(two.image, one.image, atol=2e-6)
+    np.testing.assert_allclose(two.image, one.image, rtol=1e-6, atol=2e-6)  # float32 rounding
     assert two.stats["samples_brute_force"] == one.stats["samples_brute_force"]
     for key in one.extras:
-        np.testing.assert_allclose(two.extras[key], one.extras[key], atol=2e-6)
+        np.testing.assert_allclose(two.extras[key], one.extras[key], rtol=1e-6, atol=2e-6)
 
 
 @needs_fork
@@ -63,7 +63,7 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
         one = render(vol, camera=c, step_mm=1.0, processes=1, **kw)
         four = render(vol, camera=c, step_mm=1.0, processes=4, **kw)
         assert four.stats["processes"] >= 2
-        np.testing.assert_allclose(four.image, one.image, atol=2e-6)
+        np.testing.assert_allclose(four.image, one.image, rtol=1e-6, atol=2e-6)
         for key in ("samples_brute_force", "samples", "samples_skipped", "rays_terminated_early"):
             assert four.stats[key] >= 0
         assert four.stats["samples_brute_force"] == one.stats["samples_brute_force"]
@@ -71,7 +71,7 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
     imp = Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4)
     one = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=1)
     two = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=2)
-    np.testing.assert_allclose(two.image, one.image, atol=2e-6)
+    np.testing.assert_allclose(two.image, one.image, rtol=1e-6, atol=2e-6)  # float32 rounding
     np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
 
 

@@ -796,7 +796,7 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     block for the rows step and a block-diagonal one for the columns step, so a few C calls do the
     planes' work (less Python per sample, which the two threads otherwise contend for).  Pixels
     outside a plane's valid rectangle hold clamped values the caller must not use.
-    None where a plane does not take the sparse path (whole-voxel scales, slice pair outside the block).
+    None where a plane does not take the sparse path (perspective, slice pair outside the block).
     """
     data = blk.data
     if data.ndim != 3 or not data.flags.c_contiguous or data.dtype != np.float32 or plan.perspective:
@@ -809,8 +809,8 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     # parallel projection: every plane has the same scales, offsets affine in the plane index
     P = plan.P_of(np.asarray(ms, dtype=np.float64))
     ou, su, ov, sv = plan.plane_map(P)
-    if _as_fraction(su, max_den=1) is not None or _as_fraction(sv, max_den=1) is not None:
-        return None
+    # whole-voxel scales too: strided slicing per plane measured slower than the batched products
+    # (AP chest MIP 0.73x, AP CT-Colon-Wall on the phantom 0.89x the time)
     Pc = np.clip(P, 0.0, n_p - 1.0)
     i = np.floor(Pc)
     ff = Pc - i
@@ -820,14 +820,16 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     kk = i - blk.k0
     if np.any(i < 0) or np.any(kk < 0) or np.any(kk + 2 > nk):
         return None
-    xs = np.asarray(ou)[:, None] + su * np.arange(a0, a1, dtype=np.float64)[None, :]
-    fl = np.floor(xs)
-    fu = (xs - fl).astype(np.float32)
-    iu = np.clip(fl.astype(np.intp) - blk.u0, 0, nu - 2).astype(np.int32)
-    xs = np.asarray(ov)[:, None] + sv * np.arange(b0, b1, dtype=np.float64)[None, :]
-    fl = np.floor(xs)
-    fv = (xs - fl).astype(np.float32)
-    iv = np.clip(fl.astype(np.intp) - blk.v0, 0, nv - 2).astype(np.int32)
+    # the fraction is taken from the clamped index: a sample on the block's last element (whole-voxel
+    # scales) is (size - 2, 1), exact; clamped samples outside (never used) stay finite
+    xs = np.asarray(ou)[:, None] + su * np.arange(a0, a1, dtype=np.float64)[None, :] - blk.u0
+    iu = np.clip(np.floor(xs), 0, nu - 2)
+    fu = np.clip(xs - iu, 0.0, 1.0).astype(np.float32)
+    iu = iu.astype(np.int32)
+    xs = np.asarray(ov)[:, None] + sv * np.arange(b0, b1, dtype=np.float64)[None, :] - blk.v0
+    iv = np.clip(np.floor(xs), 0, nv - 2)
+    fv = np.clip(xs - iv, 0.0, 1.0).astype(np.float32)
+    iv = iv.astype(np.int32)
     ff = ff.astype(np.float32)[:, None]
     g = np.float32(1.0) - ff
     gu = np.float32(1.0) - fu
@@ -863,10 +865,12 @@ def _resample_t(plan: ShearWarpPlan, blk: _Block, m: int, rect):
     ou, su, ov, sv = plan.plane_map(P)
     apu = _axis_plan(ou, su, a0, a1 - a0, blk.u0, blk.data.shape[1], False)
     apv = _axis_plan(ov, sv, b0, b1 - b0, blk.v0, blk.data.shape[2], False)
-    if apu[0] == "take" and apv[0] == "take":
-        out = _resample_sparse_t(blk, P, apu, apv)
-        if out is not None:
-            return out
+    # whole-voxel axes too, as in the batches (one code path: the same rounding either way)
+    apu_t = _with_fractions(_rat_to_take(apu, a1 - a0) if apu[0] == "rat" else apu, blk.data.shape[1])
+    apv_t = _with_fractions(_rat_to_take(apv, b1 - b0) if apv[0] == "rat" else apv, blk.data.shape[2])
+    out = _resample_sparse_t(blk, P, apu_t, apv_t)
+    if out is not None:
+        return out
     return np.ascontiguousarray(_resample(plan, blk, m, rect, False).T)
 
 
@@ -907,6 +911,21 @@ def _apply_axis_general(S, ap, n, axis, lo):
     out *= f.reshape((1, n) + (1,) * (S.ndim - 2))
     out += x
     return out
+
+
+def _with_fractions(ap, size: int):
+    """A ("take", idx, frac) plan with explicit fractions and every idx + 1 inside ``size``.
+
+    A whole-voxel sample on the last element (idx = size - 1, frac 0) becomes idx = size - 2 with
+    frac 1: the same value, and the sparse products never address past the block.
+    """
+    idx = np.asarray(ap[1], dtype=np.intp)
+    frac = np.zeros(idx.shape, np.float32) if ap[2] is None else np.asarray(ap[2], dtype=np.float32)
+    last = idx > size - 2
+    if np.any(last):
+        idx = np.where(last, size - 2, idx)
+        frac = np.where(last, np.float32(1.0), frac).astype(np.float32)
+    return ("take", idx, frac)
 
 
 def _rat_to_take(ap, n):
