@@ -92,8 +92,8 @@ def _ipow(x, p: float):
     return np.power(x, np.float32(p))
 
 
-def _cos_view(g, view):
-    """|n . v| with n = g / |g| (0 where g = 0), and |g|; g (3, k), view (3,) or (3, k)."""
+def _cos_view(g, view, *, need_mag: bool = True):
+    """|n . v| with n = g / |g| (0 where g = 0), and |g| (None unless ``need_mag``); g (3, k), view (3,) or (3, k)."""
     gx, gy, gz = g[0], g[1], g[2]
     mag2 = gx * gx
     mag2 += gy * gy
@@ -106,6 +106,14 @@ def _cos_view(g, view):
         dot = gx * view[0]
         dot += gy * view[1]
         dot += gz * view[2]
+    if not need_mag:
+        # |g . v| <= |g|, so where g = 0 the quotient over the floored norm is 0 as well
+        np.maximum(mag2, np.float32(1e-20), out=mag2)
+        np.sqrt(mag2, out=mag2)
+        c = np.abs(dot, out=dot)
+        c /= mag2
+        np.minimum(c, np.float32(1.0), out=c)
+        return c, None
     mag = np.sqrt(mag2)
     ok = mag2 > np.float32(1e-20)
     inv = np.divide(np.float32(1.0), mag, out=np.zeros_like(mag), where=ok)
@@ -146,7 +154,7 @@ def shade_blinn_phong(rgb, grad, view, params: ShadingParams):
     (VTK's convention).  ``rgb`` (k, 3), ``grad`` (3, k), ``view`` (3,) or (3, k).
     Returns the shaded colour (k, 3) float32 (not premultiplied).
     """
-    ndl, _ = _cos_view(np.asarray(grad, dtype=np.float32), view)
+    ndl, _ = _cos_view(np.asarray(grad, dtype=np.float32), view, need_mag=False)
     diff = ndl * np.float32(params.diffuse)
     diff += np.float32(params.ambient)
     out = np.array(rgb, dtype=np.float32, copy=True, order="C")
@@ -556,7 +564,7 @@ class Composite(Mode):
         if self.shading == "post":
             # premultiplied: (a c)(ka + kd |n.l|) + a ks |n.h|**p
             sp = self.shading_params
-            ndl, _ = _cos_view(g, ctx.view(sel))
+            ndl, _ = _cos_view(g, ctx.view(sel), need_mag=False)
             diff = ndl * np.float32(sp.diffuse)
             diff += np.float32(sp.ambient)
             _scale_channels(sub, diff, 3)

@@ -997,11 +997,19 @@ class _PlaneContext(SampleContext):
         plan = self.plan
         sc = plan.frame_scale
         oa, ob = (self.ka, self.kb * nc) if self.transposed else (self.ka * nc, self.kb)
-        da = Rf.take(np.minimum(ri + oa, n))
-        da -= Rf.take(np.maximum(ri - oa, 0))
+        reach = max(oa, ob)
+        if ri.size and int(ri.min()) >= reach and int(ri.max()) + reach <= n:
+            # every neighbour inside the plane (the usual case): no clamping passes
+            da = Rf.take(ri + oa)
+            da -= Rf.take(ri - oa)
+            db = Rf.take(ri + ob)
+            db -= Rf.take(ri - ob)
+        else:
+            da = Rf.take(np.minimum(ri + oa, n))
+            da -= Rf.take(np.maximum(ri - oa, 0))
+            db = Rf.take(np.minimum(ri + ob, n))
+            db -= Rf.take(np.maximum(ri - ob, 0))
         da *= np.float32(1.0 / (2 * self.ka)) / self.su
-        db = Rf.take(np.minimum(ri + ob, n))
-        db -= Rf.take(np.maximum(ri - ob, 0))
         db *= np.float32(1.0 / (2 * self.kb)) / self.sv
         km = np.float32(self.km)
         if self.Rp is not None and self.Rn is not None:
