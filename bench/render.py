@@ -377,7 +377,9 @@ if t:
     vtk = [float(r["ref_s"]) for r in t]
     vtk_first = [float(r["ref_first_s"]) for r in t]
     y = list(range(len(t)))
-    ax.barh([i + 0.27 for i in y], ours, 0.27, label="Voxel Voyage (numpy, 1 thread)")
+    procs = sorted({int(r.get("processes", 1) or 1) for r in t})
+    who = "1 process" if procs == [1] else "/".join(map(str, procs)) + " forked processes"
+    ax.barh([i + 0.27 for i in y], ours, 0.27, label=f"Voxel Voyage (numpy, {who})")
     ax.barh(y, vtk, 0.27, label="VTK fixed-point ray caster, repeated render (2 threads)")
     ax.barh([i - 0.27 for i in y], vtk_first, 0.27, label="VTK first render (gradient/normal set-up)")
     ax.set_yticks(y)
