@@ -53,7 +53,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("auto", "shearwarp", "raycast"), default="auto",
                    help="traversal (default auto: slice order)")
     p.add_argument("--threads", metavar="N", type=int, default=None,
-                   help="worker threads of the slice-order engine (default 1; more measured no faster here)")
+                   help="worker threads of the slice-order engine (default 1; more measured no faster "
+                        "here, use --processes)")
     p.add_argument("--processes", metavar="N", type=int, default=None,
                    help="forked worker processes of the slice-order engine (default: automatic, up to 2 on "
                         "large renders on Linux; 1 renders in this process)")

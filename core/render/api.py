@@ -25,9 +25,10 @@ from .shearwarp import NotSupported, shear_warp
 
 __all__ = ["render", "RenderResult", "MODES", "ENGINES", "build_mode", "to_display"]
 
-#: threads of the slice-order engine when ``render(threads=None)``.  One: numpy's passes over
-#: plane-sized arrays contend for cache and memory bandwidth, and on the 2-core bench machine two
-#: row bands ran at 0.8-1.0x the speed of one (interleaved runs, bench/render.py --threads).
+#: threads of the slice-order engine when ``render(threads=None)``.  One: on the 2-core bench
+#: machine two row bands on threads ran at 0.8-1.0x the speed of one (the interpreter lock between
+#: the numpy calls), while the same bands in forked processes ran 1.3-1.5x faster
+#: (``processes``, see :mod:`.parallel`).
 DEFAULT_THREADS = 1
 
 #: Render modes of :func:`render`.
