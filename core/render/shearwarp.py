@@ -860,12 +860,17 @@ def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
 
 def _resample_t(plan: ShearWarpPlan, blk: _Block, m: int, rect):
     """Linear-interpolated values of plane m over ``rect`` = (a0, a1, b0, b1), transposed: C-order (nb, na)."""
+    if not plan.perspective:
+        # parallel rays: a batch of one, so single planes and batches share one code path and rounding
+        Y = _resample_t_batch(plan, blk, [m], rect)
+        if Y is not None:
+            return Y[0]
     a0, a1, b0, b1 = rect
     P = float(plan.P_of(m))
     ou, su, ov, sv = plan.plane_map(P)
     apu = _axis_plan(ou, su, a0, a1 - a0, blk.u0, blk.data.shape[1], False)
     apv = _axis_plan(ov, sv, b0, b1 - b0, blk.v0, blk.data.shape[2], False)
-    # whole-voxel axes too, as in the batches (one code path: the same rounding either way)
+    # perspective (or a slice pair outside the block): whole-voxel axes take the sparse products too
     apu_t = _with_fractions(_rat_to_take(apu, a1 - a0) if apu[0] == "rat" else apu, blk.data.shape[1])
     apv_t = _with_fractions(_rat_to_take(apv, b1 - b0) if apv[0] == "rat" else apv, blk.data.shape[2])
     out = _resample_sparse_t(blk, P, apu_t, apv_t)
