@@ -171,6 +171,43 @@ def test_when_the_parent_job_fails_the_children_are_stopped_and_reaped():
     _assert_no_children_left()
 
 
+@needs_fork
+def test_where_fork_fails_the_jobs_run_here(monkeypatch):
+    real_fork = os.fork
+    calls = []
+
+    def fork_once():
+        calls.append(1)
+        if len(calls) > 1:
+            raise OSError(12, "Cannot allocate memory")
+        return real_fork()
+
+    monkeypatch.setattr(os, "fork", fork_once)
+    bufs = [parallel.shared_empty((2,), np.float32) for _ in range(4)]
+
+    def job(n):
+        def f():
+            bufs[n][...] = n
+            return n
+        return f
+
+    info = {}
+    assert parallel.run_forked([job(n) for n in range(4)], info=info) == [0, 1, 2, 3]
+    assert info["forked"] == 1
+    for n, b in enumerate(bufs):
+        assert np.all(b == n)
+    monkeypatch.setattr(os, "fork", real_fork)
+    _assert_no_children_left()
+    # and a whole render still gives the one-process image
+    monkeypatch.setattr(os, "fork", lambda: (_ for _ in ()).throw(OSError(11, "Resource temporarily unavailable")))
+    vol = blob_volume(dtype=np.float32)
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=48)
+    a = render(vol, camera=cam, mode="mip", step_mm=0.5, processes=1)
+    b = render(vol, camera=cam, mode="mip", step_mm=0.5, processes=2)
+    np.testing.assert_allclose(b.image, a.image, rtol=1e-6, atol=2e-6)
+    assert b.stats["processes"] == 1  # what really ran
+
+
 def _assert_no_children_left():
     with pytest.raises(ChildProcessError):
         os.waitpid(-1, os.WNOHANG)

@@ -115,15 +115,19 @@ def _collect(pid: int, rfd: int, *, kill: bool):
     raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
 
 
-def run_forked(jobs):
+def run_forked(jobs, *, info: dict | None = None):
     """Run zero-argument callables at once: the first here, each other one in a forked child.
 
     Returns their return values in order (children's values are pickled back, so keep them small;
-    arrays go into :func:`shared_empty` buffers made before the call).  A child's exception is raised
+    arrays go into :func:`shared_empty` buffers made before the call).  Where ``fork`` fails (no
+    memory or process slots), that job and the ones after it run here, one after another;
+    ``info["forked"]`` (when a dict is given) says how many children ran.  A child's exception is raised
     here as :class:`WorkerError` with the child's traceback; if the parent's own job raises, the
     children are killed and reaped before the exception propagates.
     """
     jobs = list(jobs)
+    if info is not None:
+        info["forked"] = 0
     if not jobs:
         return []
     if len(jobs) > 1 and not hasattr(os, "fork"):
@@ -131,29 +135,42 @@ def run_forked(jobs):
     # buffered output would otherwise be written twice (by the parent and by nobody: children use _exit)
     sys.stdout.flush()
     sys.stderr.flush()
-    children = []
+    children = []  # (index, pid, read end) of each forked job
+    local = []  # jobs that could not be forked (no memory or process slots): run here afterwards
     try:
-        for job in jobs[1:]:
+        for n, job in enumerate(jobs[1:], start=1):
+            if local:
+                local.append(n)
+                continue
             rfd, wfd = os.pipe()
-            pid = os.fork()
+            try:
+                pid = os.fork()
+            except OSError:
+                os.close(rfd)
+                os.close(wfd)
+                local.append(n)
+                continue
             if pid == 0:  # pragma: no cover - child
                 os.close(rfd)
                 _child(job, wfd)
             os.close(wfd)
-            children.append((pid, rfd))
-        first = jobs[0]()
+            children.append((n, pid, rfd))
+        if info is not None:
+            info["forked"] = len(children)
+        results = [None] * len(jobs)
+        results[0] = jobs[0]()
+        for n in local:
+            results[n] = jobs[n]()
     except BaseException:
-        for pid, rfd in children:
+        for _, pid, rfd in children:
             _collect(pid, rfd, kill=True)
         raise
-    results = [first]
     error = None
-    for pid, rfd in children:
+    for n, pid, rfd in children:
         try:
-            results.append(_collect(pid, rfd, kill=False))
+            results[n] = _collect(pid, rfd, kill=False)
         except WorkerError as exc:  # reap every child before raising the first failure
             error = error or exc
-            results.append(None)
     if error is not None:
         raise error
     return results

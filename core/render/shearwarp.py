@@ -1331,7 +1331,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
                        processes=processes > 1, threads=threads)
         stats["threads"] = 1 if processes > 1 else len(bands)
-        stats["processes"] = len(bands) if processes > 1 else 1
+        stats.setdefault("processes", 1)  # _run_bands records how many processes really rendered
     res = mode.finish(st)
     a, b = plan.final_coords()
     warp = _Warp(plan.NA, plan.NB, a, b)
@@ -1393,7 +1393,9 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
         return job["stats"]
 
     if processes:
-        results = parallel.run_forked([(lambda j=j: call(j)) for j in jobs])
+        info = {}
+        results = parallel.run_forked([(lambda j=j: call(j)) for j in jobs], info=info)
+        stats["processes"] = 1 + info["forked"]
         for job, res in zip(jobs, results):
             job["stats"] = res
             if job["out"] is not None:
