@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .errors import GeometryError, MemoryLimitError, ValidationError
-from .small_linalg import inv3
+from .small_linalg import inv3, rows_times
 
 __all__ = [
     "Volume",
@@ -193,12 +193,12 @@ class Volume:
         """Continuous voxel indices (..., 3) -> LPS millimetres (..., 3)."""
         ijk = np.asarray(ijk, dtype=np.float64)
         a = self.affine
-        return np.einsum("...k,jk->...j", ijk, a[:3, :3]) + a[:3, 3]  # ijk @ A.T without BLAS threads
+        return rows_times(ijk, a[:3, :3].T) + a[:3, 3]
 
     def patient_to_index(self, lps_mm) -> np.ndarray:
         """LPS millimetres (..., 3) -> continuous voxel indices (..., 3)."""
         p = np.asarray(lps_mm, dtype=np.float64) - self.origin_mm
-        return np.einsum("...k,jk->...j", p, inv3(self.affine[:3, :3]))  # p @ inv.T without BLAS threads
+        return rows_times(p, inv3(self.affine[:3, :3]).T)
 
     def world_matrix(self, *, scale_m_per_mm: float = DEFAULT_SCALE_M_PER_MM) -> np.ndarray:
         """4x4 index -> Blender world (RAS, metres by default)."""

@@ -19,8 +19,7 @@ from _render_helpers import blob_volume, ramp_classifier
 from voxel_voyage.core.errors import ValidationError
 from voxel_voyage.core.render import Importance, render, view_camera
 from voxel_voyage.core.render import parallel
-from voxel_voyage.core.render.geometry import rows_dot, rows_times
-from voxel_voyage.core.small_linalg import inv3
+from voxel_voyage.core.small_linalg import inv3, rows_dot, rows_times
 
 needs_fork = pytest.mark.skipif(not parallel.fork_available(), reason="forked workers need Linux (os.fork)")
 

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import GeometryError, ValidationError
+from ..small_linalg import rows_dot
 from ..volume import Volume
-from .geometry import rows_dot
 
 __all__ = ["Camera", "view_camera", "VIEWS", "view_direction"]
 

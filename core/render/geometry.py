@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import GeometryError, ValidationError
 from ..volume import Volume
 
-__all__ = ["rows_times", "rows_dot", "ClipRegion", "clip_region", "ray_intervals"]
+__all__ = ["ClipRegion", "clip_region", "ray_intervals"]
 
 
 @dataclass(frozen=True)
@@ -50,20 +50,6 @@ class ClipRegion:
         for pl in self.planes:
             inside &= (p @ pl[:3] + pl[3]) >= 0
         return inside
-
-
-def rows_times(x, m):
-    """``x @ m`` for many short rows (``x`` (..., k), ``m`` (k, n)) without BLAS.
-
-    A BLAS product over hundreds of thousands of rays wakes the BLAS thread pool, whose threads then
-    spin for a while after the call: on two cores that takes CPU time from a second render worker.
-    """
-    return np.einsum("...k,kn->...n", np.asarray(x), np.asarray(m))
-
-
-def rows_dot(x, v):
-    """``x @ v`` for many short rows and one vector ``v`` (k,), without BLAS (see :func:`rows_times`)."""
-    return np.einsum("...k,k->...", np.asarray(x), np.asarray(v))
 
 
 def clip_region(volume: Volume, *, clip_box_mm=None, clip_planes=None) -> ClipRegion:

@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from ..small_linalg import inv3
-from .geometry import ClipRegion, ray_intervals, rows_times
+from ..small_linalg import inv3, rows_times
+from .geometry import ClipRegion, ray_intervals
 from .modes import Mode, SampleContext
 from .sampling import gradient_points, sample_points
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..small_linalg import rows_times
+
 __all__ = ["sample_points", "gradient_points", "extract_block", "fastest_axis", "INTERPOLATIONS"]
 
 INTERPOLATIONS = ("linear", "nearest")
@@ -92,7 +94,7 @@ def gradient_points(vox: np.ndarray, ijk: np.ndarray, minv_t: np.ndarray, *, int
         q[:, a] -= 2 * h
         fm = sample_points(vox, q, interpolation=interpolation)
         g[:, a] = (fp - fm) / np.float32(2 * h)
-    return np.einsum("nk,jk->nj", g, minv_t.astype(np.float32)).astype(np.float32)  # g @ minv_t.T, no BLAS threads
+    return rows_times(g, minv_t.T.astype(np.float32)).astype(np.float32)
 
 
 def extract_block(vox: np.ndarray, axis: int, k_range: tuple, u_range: tuple, v_range: tuple, *,

@@ -47,9 +47,9 @@ import numpy as np
 import scipy.sparse as _sp
 
 from ..errors import GeometryError
-from ..small_linalg import inv3
+from ..small_linalg import inv3, rows_times
 from . import parallel
-from .geometry import ClipRegion, ray_intervals, rows_times
+from .geometry import ClipRegion, ray_intervals
 from .modes import MIP, Average, Composite, MinIP, Mode, SampleContext, XRay
 from .sampling import extract_block
 
