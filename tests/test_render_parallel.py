@@ -74,6 +74,62 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
     np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
 
 
+@needs_fork
+@pytest.mark.parametrize("mode", ["mip", "minip"])
+def test_order_free_modes_split_the_slabs_between_processes(colon, mode):
+    """MIP and MinIP hand whole slabs to the workers and merge partial states: the very same image,
+    every slab rendered exactly once (no plane resampled twice), skipping still counted."""
+    vol, truth = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    one = render(vol, camera=cam, mode=mode, step_mm=0.5, processes=1)
+    two = render(vol, camera=cam, mode=mode, step_mm=0.5, processes=2)
+    assert two.stats["processes"] == 2
+    np.testing.assert_array_equal(two.image, one.image)  # max and min are exact in any order
+    np.testing.assert_array_equal(two.extras["coverage"], one.extras["coverage"])
+    assert two.stats["slabs"] == one.stats["slabs"] > 1
+    assert two.stats["samples_brute_force"] == one.stats["samples_brute_force"]
+    s2 = two.stats
+    assert s2["samples"] + s2["samples_skipped"] + s2["samples_coarsened"] == s2["samples_brute_force"]
+    # the focus mask of importance sampling is merged from both workers
+    imp = Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4)
+    one = render(vol, camera=cam, mode=mode, step_mm=1.0, importance=imp, processes=1)
+    two = render(vol, camera=cam, mode=mode, step_mm=1.0, importance=imp, processes=2)
+    np.testing.assert_array_equal(two.image, one.image)
+    np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
+
+
+@needs_fork
+def test_a_work_queue_hands_each_task_to_exactly_one_process():
+    import time
+
+    def worker():
+        got = []
+        for task in queue:
+            got.append(task)
+            time.sleep(0.0005)
+        return got
+
+    with parallel.WorkQueue(range(300)) as queue:
+        parts = parallel.run_forked([worker, worker, worker])
+    taken = [t for part in parts for t in part]
+    assert sorted(taken) == list(range(300))  # every task once, none twice
+    assert all(part == sorted(part) for part in parts)  # each worker takes them in queue order
+    assert sum(1 for part in parts if part) >= 2  # the children took some too
+    _assert_no_children_left()
+
+
+def test_a_work_queue_ends_instead_of_blocking_and_refuses_what_does_not_fit():
+    with parallel.WorkQueue([]) as queue:
+        assert queue.take() is None
+    queue = parallel.WorkQueue([7, 3])
+    assert list(queue) == [7, 3]
+    assert queue.take() is None
+    queue.close()
+    assert queue.take() is None
+    with pytest.raises(ValueError, match="at most 16384 tasks"):
+        parallel.WorkQueue(range(20000))
+
+
 def test_processes_is_validated_and_chosen():
     vol = blob_volume(dtype=np.float32)
     cam = view_camera(vol, view="ap", size=24)

@@ -301,6 +301,8 @@ class MIP(Mode):
 
     name = "mip"
     cost = 1.0
+    #: samples may be combined in any order: partial states of disjoint slabs merge with :meth:`combine`
+    order_free = True
     _fill = -np.inf
     _op = staticmethod(np.maximum)
 
@@ -319,6 +321,10 @@ class MIP(Mode):
     def skip_measure(self, st):
         # a brick can only raise the maximum if its largest value exceeds it
         return st["acc"]
+
+    def combine(self, st, other):
+        """Merge ``other``, the state of other samples of the same rays, into ``st`` (exact: max is order-free)."""
+        self._op(st["acc"], other["acc"], out=st["acc"])
 
     def finish(self, st):
         acc = st["acc"]

@@ -26,7 +26,7 @@ import traceback
 
 import numpy as np
 
-__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkerError",
+__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkQueue", "WorkerError",
            "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
@@ -76,6 +76,62 @@ def shared_empty(shape, dtype=np.float32) -> np.ndarray:
     n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     buf = mmap.mmap(-1, max(n, 1), flags=mmap.MAP_SHARED | mmap.MAP_ANONYMOUS)
     return np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64))).reshape(shape)
+
+
+class WorkQueue:
+    """Task numbers shared by a process and the children it forks next: each task goes to whoever asks first.
+
+    The numbers are written into a pipe before the fork and its write end is closed, so every
+    :meth:`take` is one 4-byte read (pipe reads that small are atomic: no task is taken twice or
+    torn), and an empty pipe reads as the end, never blocks.  A worker that finishes early takes
+    more tasks, which evens out workers that run at different speeds.  Use as a context manager
+    (or call :meth:`close`) in the process that made it; children exit without closing.
+    """
+
+    _ITEM = 4
+
+    def __init__(self, tasks):
+        tasks = np.asarray(list(tasks), dtype="<i4")
+        payload = tasks.tobytes()
+        if len(payload) > 65536:
+            raise ValueError(f"at most {65536 // self._ITEM} tasks fit in one queue, got {tasks.size}")
+        self._rfd, wfd = os.pipe()
+        try:
+            written = 0
+            while written < len(payload):
+                written += os.write(wfd, payload[written:])
+        finally:
+            os.close(wfd)
+
+    def take(self):
+        """The next task number, or None when every task has been taken."""
+        if self._rfd is None:
+            return None
+        data = os.read(self._rfd, self._ITEM)
+        if not data:
+            return None
+        if len(data) != self._ITEM:  # pragma: no cover - cannot happen with whole-item reads
+            raise WorkerError(f"work queue read {len(data)} bytes of a {self._ITEM}-byte task")
+        return int(np.frombuffer(data, dtype="<i4")[0])
+
+    def __iter__(self):
+        while True:
+            task = self.take()
+            if task is None:
+                return
+            yield task
+
+    def close(self):
+        if self._rfd is not None:
+            os.close(self._rfd)
+            self._rfd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
 
 
 def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked child (coverage does not follow)

@@ -970,6 +970,7 @@ class _PlaneContext(SampleContext):
         self.kb = max(1, int(round(1.0 / scale_v))) if scale_v < 1 else 1
         self.km = km
         self._dense = dense
+        self._n_block = 0  # samples in the dense block (set by the caller that knows it)
         self._rel = rel
         self._pix = pix
         self._c = depth_c
@@ -993,14 +994,45 @@ class _PlaneContext(SampleContext):
         r, c = np.divmod(sel, w_s)
         return (r + a0) * self.plan.NB + (c + b0)
 
+    def _block_differences(self, sel):
+        """(da, db, dm) at ``sel`` from whole-block differences, or None.
+
+        For samples laid out like the planes (dense, transposed state) the neighbour differences of
+        the whole sample block are three passes over contiguous rows; picking them at ``sel`` then
+        costs three gathers, instead of six gathers at offsets computed per sample.  Worth it when
+        the selection is not sparse (it is a third of the block for CT-Bone).
+        """
+        if self._dense is None or not self.state_transposed or self.Rp is None or self.Rn is None:
+            return None
+        R = self.R
+        w_s, r_off, c_off, _, _ = self._dense
+        n_s = sel.size
+        h_s = -(-int(self._n_block) // w_s) if self._n_block else 0
+        if h_s == 0 or n_s * _DENSE_GRADIENT_SHARE < h_s * w_s:
+            return None
+        ka, kb = self.ka, self.kb
+        if r_off < kb or c_off < ka or r_off + h_s + kb > R.shape[0] or c_off + w_s + ka > R.shape[1]:
+            return None
+        rows = slice(r_off, r_off + h_s)
+        cols = slice(c_off, c_off + w_s)
+        da = np.subtract(R[rows, c_off + ka:c_off + ka + w_s], R[rows, c_off - ka:c_off - ka + w_s]).reshape(-1)
+        db = np.subtract(R[r_off + kb:r_off + kb + h_s, cols], R[r_off - kb:r_off - kb + h_s, cols]).reshape(-1)
+        dm = np.subtract(self.Rn[rows, cols], self.Rp[rows, cols]).reshape(-1)
+        return da.take(sel), db.take(sel), dm.take(sel)
+
     def gradient(self, sel):
+        diffs = self._block_differences(sel)
+        if diffs is not None:
+            da, db, dm = diffs
+            da *= np.float32(1.0 / (2 * self.ka)) / self.su
+            db *= np.float32(1.0 / (2 * self.kb)) / self.sv
+            dm *= np.float32(0.5) / np.float32(self.km)
+            return self._frame_gradient(sel, da, db, dm)
         ri = self._r_index(sel)
         R = self.R
         nc = R.shape[1]
         n = R.size - 1
         Rf = R.reshape(-1)
-        plan = self.plan
-        sc = plan.frame_scale
         oa, ob = (self.ka, self.kb * nc) if self.transposed else (self.ka * nc, self.kb)
         reach = max(oa, ob)
         if ri.size and int(ri.min()) >= reach and int(ri.max()) + reach <= n:
@@ -1027,6 +1059,12 @@ class _PlaneContext(SampleContext):
             dm = (Rf.take(ri) - self.Rp.reshape(-1).take(ri)) / km
         else:
             dm = np.zeros_like(da)
+        return self._frame_gradient(sel, da, db, dm)
+
+    def _frame_gradient(self, sel, da, db, dm):
+        """(3, k) gradient in the local frame from the differences along a, b (per intermediate pixel) and m."""
+        plan = self.plan
+        sc = plan.frame_scale
         if plan.perspective:
             pi = self._p_index(sel)
             dudm = plan.dudm.reshape(-1).take(pi)
@@ -1325,7 +1363,9 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             bands = _bands(plan, processes)
         else:
             bands = _bands(plan, threads * band_split)
-        if len(bands) == 1:
+        if processes > 1 and getattr(mode, "order_free", False) and plan.m_hi > plan.m_lo:
+            _run_depth_split(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
+        elif len(bands) == 1:
             _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
         else:
             _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
@@ -1426,6 +1466,49 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
                                      - stats["samples_skipped"] - stats["samples_terminated"])
 
 
+def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: int):
+    """Order-free modes (MIP, MinIP): forked workers take whole slabs from a shared queue.
+
+    Each worker keeps its own partial state over the whole intermediate image and the partial
+    states are combined at the end (:meth:`~.modes.MIP.combine`).  Unlike row bands, no plane is
+    resampled by two workers, so the per-plane work is not repeated, and a worker that runs faster
+    (the two cores of a shared machine often do not run alike) simply takes more slabs.  Skipping
+    stays exact: a worker skips a brick only when its own partial maximum already reaches the
+    brick's largest value, and the combined maximum is at least that.
+    """
+    brick = kw["bricks"].brick if kw.get("bricks") is not None else 8
+    n_slabs = int(_slab_ranges(plan, mode, brick)[1].size)
+    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
+    partial = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes - 1)]
+    for p_st in partial:
+        for k, v in st.items():
+            p_st[k][...] = v
+    with parallel.WorkQueue(range(n_slabs)) as queue:
+
+        def job(n):
+            sub_stats = {k: 0 for k in _BAND_STATS}
+            _run_slabs(plan, volume, mode, st if n == 0 else partial[n - 1], sub_stats,
+                       progress=progress if n == 0 else None, slab_ids=queue, count_brute_force=False, **kw)
+            return sub_stats
+
+        info = {}
+        results = parallel.run_forked([(lambda n=n: job(n)) for n in range(processes)], info=info)
+    stats["processes"] = 1 + info["forked"]
+    for p_st in partial:
+        mode.combine(st, p_st)
+    fm = None
+    for res in results:
+        for k, val in res.items():
+            if k == "focus_mask_int":
+                fm = val if fm is None else (fm | val)
+            elif isinstance(val, (int, np.integer)):
+                stats[k] = stats.get(k, 0) + int(val)
+    if fm is not None:
+        stats["focus_mask_int"] = fm
+    stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"]
+                                     - stats["samples_skipped"] - stats["samples_terminated"])
+
+
 def _bands(plan, threads: int):
     """Row bands of the intermediate image with about equal numbers of samples each."""
     threads = max(1, int(threads))
@@ -1447,8 +1530,25 @@ def _bands(plan, threads: int):
     return [(cuts[i] * T, cuts[i + 1] * T) for i in range(threads) if cuts[i + 1] > cuts[i]]
 
 
+def _slab_ranges(plan, mode, brick: int):
+    """(ms, starts, ends): the planes m_lo..m_hi - 1 and, per slab, the index range of its planes in ``ms``."""
+    ms = np.arange(plan.m_lo, plan.m_hi)
+    n_bp = int(math.ceil(plan.n_uvp[2] / brick))
+    Ps = plan.P_of(ms)
+    # a slab spans `layers` brick layers: fewer, thicker slabs cost less per-slab work (tile queries,
+    # blocks, batches) but skip and terminate more coarsely along the rays
+    layers = _slab_layers(mode, n_bp)
+    layer = np.clip(np.floor(Ps / (brick * layers)), 0, (n_bp - 1) // layers).astype(np.int64)
+    cuts = np.flatnonzero(np.diff(layer)) + 1
+    starts = np.concatenate([[0], cuts]).astype(np.int64)
+    ends = np.concatenate([cuts, [ms.size]]).astype(np.int64)
+    return ms, starts, ends
+
+
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
-               focus_labels, dense_fraction, progress):
+               focus_labels, dense_fraction, progress, slab_ids=None, count_brute_force: bool = True):
+    """Composite the slabs of ``plan`` into ``st`` front to back (``slab_ids``: only these, in this order;
+    order-free modes only, see :func:`_run_depth_split`)."""
     vox = volume.voxels
     nearest = interpolation == "nearest"
     NA, NB, T = plan.NA, plan.NB, plan.tile
@@ -1457,7 +1557,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     mf, me = plan.mf, plan.me
     n_planes_total = plan.n_planes
     m_lo, m_hi = plan.m_lo, plan.m_hi
-    stats["samples_brute_force"] += int(np.maximum(me - mf, 0).sum())
+    if count_brute_force:
+        stats["samples_brute_force"] += int(np.maximum(me - mf, 0).sum())
     if m_hi <= m_lo:
         return
     # tiles
@@ -1488,16 +1589,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     b_tile0 = np.arange(NTb) * T
     lab_vox = labels
     pre = mode.value_source == "tau_rgb"
-    # slabs: consecutive planes in the same brick layer along p
-    ms = np.arange(m_lo, m_hi)
-    Ps = plan.P_of(ms)
-    # a slab spans `layers` brick layers: fewer, thicker slabs cost less per-slab work (tile queries,
-    # blocks, batches) but skip and terminate more coarsely along the rays
-    layers = _slab_layers(mode, n_bp)
-    layer = np.clip(np.floor(Ps / (B * layers)), 0, (n_bp - 1) // layers).astype(np.int64)
-    cuts = np.flatnonzero(np.diff(layer)) + 1
-    starts = np.concatenate([[0], cuts])
-    ends = np.concatenate([cuts, [ms.size]])
+    # slabs: consecutive planes in the same brick layers along p
+    ms, starts, ends = _slab_ranges(plan, mode, B)
     n_slabs = starts.size
     is_parallel = not plan.perspective
     km = max(1, int(round(1.0 / plan.dp))) if plan.dp < 1 else 1
@@ -1507,7 +1600,9 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     grad_margin = max(1, int(round(1.0 / smin))) if smin < 1 else 1
     bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
     cnt_slabs = _slab_tile_counts(mf, me, bounds, T)
-    for si in range(n_slabs):
+    for si in (range(n_slabs) if slab_ids is None else slab_ids):
+        if not 0 <= si < n_slabs:
+            raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
         m0 = int(ms[starts[si]])
         m1 = int(ms[ends[si] - 1]) + 1
         stats["slabs"] += 1
@@ -1880,11 +1975,15 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         ou, su, ov, sv = plan.plane_map(float(plan.P_of(m)))
         ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
                             dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True)
+        ctx._n_block = (a1 - a0) * (b1 - b0)
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += (a1 - a0) * (b1 - b0)
     for k, arr in st.items():
         arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k], 0, 1)
 
+
+#: whole-block gradient differences when at least 1 / this of the block's samples are shaded
+_DENSE_GRADIENT_SHARE = 10
 
 #: planes resampled per call by :func:`_dense_transposed_slab` (1: one at a time)
 _BATCH_PLANES = 4
