@@ -75,16 +75,20 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
 
 
 @needs_fork
-@pytest.mark.parametrize("mode", ["mip", "minip"])
+@pytest.mark.parametrize("mode", ["mip", "minip", "xray", "average"])
 def test_order_free_modes_split_the_slabs_between_processes(colon, mode):
-    """MIP and MinIP hand whole slabs to the workers and merge partial states: the very same image,
-    every slab rendered exactly once (no plane resampled twice), skipping still counted."""
+    """MIP, MinIP, X-ray and average hand whole slabs to the workers and merge partial states: the
+    same image (max and min exactly, sums to float rounding), every slab rendered exactly once (no
+    plane resampled twice), skipping still counted."""
     vol, truth = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
     one = render(vol, camera=cam, mode=mode, step_mm=0.5, processes=1)
     two = render(vol, camera=cam, mode=mode, step_mm=0.5, processes=2)
     assert two.stats["processes"] == 2
-    np.testing.assert_array_equal(two.image, one.image)  # max and min are exact in any order
+    if mode in ("mip", "minip"):
+        np.testing.assert_array_equal(two.image, one.image)  # max and min are exact in any order
+    else:
+        np.testing.assert_allclose(two.image, one.image, rtol=1e-5, atol=1e-5)  # sums in another order
     np.testing.assert_array_equal(two.extras["coverage"], one.extras["coverage"])
     assert two.stats["slabs"] == one.stats["slabs"] > 1
     assert two.stats["samples_brute_force"] == one.stats["samples_brute_force"]
@@ -94,8 +98,19 @@ def test_order_free_modes_split_the_slabs_between_processes(colon, mode):
     imp = Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4)
     one = render(vol, camera=cam, mode=mode, step_mm=1.0, importance=imp, processes=1)
     two = render(vol, camera=cam, mode=mode, step_mm=1.0, importance=imp, processes=2)
-    np.testing.assert_array_equal(two.image, one.image)
+    np.testing.assert_allclose(two.image, one.image, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
+
+
+def test_front_to_back_compositing_does_not_claim_to_be_order_free():
+    from voxel_voyage.core.render.api import build_mode
+
+    cls = ramp_classifier(-600, 400, 0.2)
+    comp = build_mode("dvr", classifier=cls)
+    assert not comp.order_free
+    with pytest.raises(NotImplementedError, match="composites in order"):
+        comp.combine({}, {})
+    assert all(build_mode(m, classifier=None).order_free for m in ("mip", "minip", "xray", "average"))
 
 
 @needs_fork

@@ -185,6 +185,9 @@ class Mode:
     termination = None
     #: rough cost of one sample in whole-array operations (chooses dense or gathered compositing)
     cost = 10.0
+    #: the samples of a ray may be taken in any order: partial states of disjoint slabs of the same
+    #: rays merge with :meth:`combine` (MIP, MinIP, X-ray, average; not front-to-back compositing)
+    order_free = False
 
     def init_state(self, shape) -> dict:
         raise NotImplementedError
@@ -204,6 +207,10 @@ class Mode:
     def skip_measure(self, st):
         """Per-ray threshold for :meth:`brick_score` (None: the constant 0.5)."""
         return None
+
+    def combine(self, st, other) -> None:
+        """Merge ``other`` (the state of other slabs of the same rays) into ``st``; order-free modes only."""
+        raise NotImplementedError(f"{type(self).__name__} composites in order: its partial states do not merge")
 
     def finish(self, st) -> dict:
         raise NotImplementedError
@@ -231,6 +238,8 @@ class XRay(Mode):
 
     name = "xray"
     cost = 4.0
+    #: a sum along the ray: partial sums of disjoint slabs add up (float rounding aside), see :meth:`combine`
+    order_free = True
 
     def __init__(self, *, mu_water_per_mm: float = MU_WATER_PER_MM, units: str = "HU"):
         if not (np.isfinite(mu_water_per_mm) and mu_water_per_mm > 0):
@@ -262,6 +271,11 @@ class XRay(Mode):
         # mu = 0 for every value <= -1000 HU: such bricks add nothing
         return (grid.vmax > -1000.0).astype(np.float32)
 
+    def combine(self, st, other):
+        """Add ``other``, the partial sums of other slabs of the same rays, into ``st``."""
+        for key, arr in st.items():
+            arr += other[key]
+
     def finish(self, st):
         acc = st["acc"]
         return {"image": acc, "transmission": np.exp(-acc.astype(np.float64)).astype(np.float32),
@@ -273,6 +287,9 @@ class Average(Mode):
 
     name = "average"
     cost = 3.0
+    #: weighted sums along the ray, merged like X-ray's
+    order_free = True
+    combine = XRay.combine
 
     def __init__(self, *, background: float = 0.0):
         self.background = float(background)
