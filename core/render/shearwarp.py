@@ -789,73 +789,105 @@ def _indptr(n_rows: int, per_row: int) -> np.ndarray:
     return arr
 
 
+class _PreparedPlanes:
+    """The sparse-product weights of a run of parallel planes over ``rect`` = (a0, a1, b0, b1), computed once.
+
+    Rows step: one (q na, nk nu) matrix over the whole block with four weights per row (the lerp
+    between the slice pair around each plane and the lerp along u); columns step: a block-diagonal
+    matrix with two weights per row.  :meth:`resample` applies them to any consecutive planes of
+    the run, so a slab pays the per-plane parameter work (a few dozen small numpy calls) once, not
+    once per batch: each row band of the image pays it again, so it is what bands cost on top.
+    ``ok`` is False where a plane does not take the sparse path (perspective, float64 or channel
+    blocks, a slice pair outside the block).  Pixels outside a plane's valid rectangle hold clamped
+    values the caller must not use.
+    """
+
+    def __init__(self, plan: ShearWarpPlan, blk: _Block, ms, rect):
+        self.ms = [int(m) for m in ms]
+        self.rect = rect
+        data = blk.data
+        self.ok = (data.ndim == 3 and data.flags.c_contiguous and data.dtype == np.float32
+                   and not plan.perspective and len(self.ms) > 0)
+        if not self.ok:
+            return
+        a0, a1, b0, b1 = rect
+        na, nb = a1 - a0, b1 - b0
+        nk, nu, nv = data.shape
+        n_p = blk.n_p
+        # parallel projection: every plane has the same scales, offsets affine in the plane index
+        P = plan.P_of(np.asarray(self.ms, dtype=np.float64))
+        ou, su, ov, sv = plan.plane_map(P)
+        # whole-voxel scales too: strided slicing per plane measured slower than the batched products
+        # (AP chest MIP 0.73x, AP CT-Colon-Wall on the phantom 0.89x the time)
+        Pc = np.clip(P, 0.0, n_p - 1.0)
+        i = np.floor(Pc)
+        ff = Pc - i
+        last = i + 1 > n_p - 1
+        i = np.where(last, n_p - 2, i).astype(np.intp)
+        ff = np.where(last, 1.0, ff)
+        kk = i - blk.k0
+        if np.any(i < 0) or np.any(kk < 0) or np.any(kk + 2 > nk):
+            self.ok = False
+            return
+        # the fraction is taken from the clamped index: a sample on the block's last element (whole-voxel
+        # scales) is (size - 2, 1), exact; clamped samples outside (never used) stay finite
+        xs = np.asarray(ou)[:, None] + su * np.arange(a0, a1, dtype=np.float64)[None, :] - blk.u0
+        iu = np.clip(np.floor(xs), 0, nu - 2)
+        fu = np.clip(xs - iu, 0.0, 1.0).astype(np.float32)
+        iu = iu.astype(np.int32)
+        xs = np.asarray(ov)[:, None] + sv * np.arange(b0, b1, dtype=np.float64)[None, :] - blk.v0
+        iv = np.clip(np.floor(xs), 0, nv - 2)
+        fv = np.clip(xs - iv, 0.0, 1.0).astype(np.float32)
+        iv = iv.astype(np.int32)
+        ff = ff.astype(np.float32)[:, None]
+        g = np.float32(1.0) - ff
+        gu = np.float32(1.0) - fu
+        q = len(self.ms)
+        w = np.empty((q, na, 4), np.float32)
+        np.multiply(gu, g, out=w[..., 0])
+        np.multiply(fu, g, out=w[..., 1])
+        np.multiply(gu, ff, out=w[..., 2])
+        np.multiply(fu, ff, out=w[..., 3])
+        cols = np.empty((q, na, 4), np.int32)
+        np.add(iu, (kk.astype(np.int32) * np.int32(nu))[:, None], out=cols[..., 0])
+        np.add(cols[..., 0], 1, out=cols[..., 1])
+        np.add(cols[..., 0], nu, out=cols[..., 2])
+        np.add(cols[..., 0], nu + 1, out=cols[..., 3])
+        wv = np.empty((q, nb, 2), np.float32)
+        np.subtract(np.float32(1.0), fv, out=wv[..., 0])
+        wv[..., 1] = fv
+        self._w, self._cols, self._wv, self._iv = w, cols, wv, iv
+        self._iv_lo = iv.min(axis=1)
+        self._iv_hi = iv.max(axis=1)
+        self._flat = data.reshape(nk * nu, nv)
+        self._na, self._nb, self._nkuv = na, nb, (nk, nu, nv)
+
+    def resample(self, n0: int, n1: int) -> np.ndarray:
+        """Planes ``ms[n0:n1]`` over ``rect``, transposed: C-order (n1 - n0, nb, na)."""
+        q = n1 - n0
+        na, nb = self._na, self._nb
+        nk, nu, nv = self._nkuv
+        X = _csr_times(_indptr(q * na, 4), self._cols[n0:n1].reshape(-1), self._w[n0:n1].reshape(-1), nk * nu,
+                       self._flat)
+        c0 = int(self._iv_lo[n0:n1].min())
+        c1 = int(self._iv_hi[n0:n1].max()) + 2
+        nc = c1 - c0
+        Xt = np.ascontiguousarray(X.reshape(q, na, nv)[:, :, c0:c1].transpose(0, 2, 1))  # (q, nc, na)
+        cv = np.empty((q, nb, 2), np.int32)
+        np.add(self._iv[n0:n1], (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None],
+               out=cv[..., 0])
+        np.add(cv[..., 0], 1, out=cv[..., 1])
+        return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), self._wv[n0:n1].reshape(-1), q * nc,
+                          Xt.reshape(q * nc, na)).reshape(q, nb, na)
+
+
 def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
     """Planes ``ms`` over ``rect`` = (a0, a1, b0, b1) at once, transposed: C-order (len(ms), nb, na).
 
-    The same weights as :func:`_resample_sparse_t`, stacked: one (q na, nk nu) matrix over the whole
-    block for the rows step and a block-diagonal one for the columns step, so a few C calls do the
-    planes' work (less Python per sample, which the two threads otherwise contend for).  Pixels
-    outside a plane's valid rectangle hold clamped values the caller must not use.
-    None where a plane does not take the sparse path (perspective, slice pair outside the block).
+    One :class:`_PreparedPlanes` for just these planes (None where they do not take the sparse path).
     """
-    data = blk.data
-    if data.ndim != 3 or not data.flags.c_contiguous or data.dtype != np.float32 or plan.perspective:
-        return None
-    a0, a1, b0, b1 = rect
-    na, nb = a1 - a0, b1 - b0
-    nk, nu, nv = data.shape
-    n_p = blk.n_p
-    q = len(ms)
-    # parallel projection: every plane has the same scales, offsets affine in the plane index
-    P = plan.P_of(np.asarray(ms, dtype=np.float64))
-    ou, su, ov, sv = plan.plane_map(P)
-    # whole-voxel scales too: strided slicing per plane measured slower than the batched products
-    # (AP chest MIP 0.73x, AP CT-Colon-Wall on the phantom 0.89x the time)
-    Pc = np.clip(P, 0.0, n_p - 1.0)
-    i = np.floor(Pc)
-    ff = Pc - i
-    last = i + 1 > n_p - 1
-    i = np.where(last, n_p - 2, i).astype(np.intp)
-    ff = np.where(last, 1.0, ff)
-    kk = i - blk.k0
-    if np.any(i < 0) or np.any(kk < 0) or np.any(kk + 2 > nk):
-        return None
-    # the fraction is taken from the clamped index: a sample on the block's last element (whole-voxel
-    # scales) is (size - 2, 1), exact; clamped samples outside (never used) stay finite
-    xs = np.asarray(ou)[:, None] + su * np.arange(a0, a1, dtype=np.float64)[None, :] - blk.u0
-    iu = np.clip(np.floor(xs), 0, nu - 2)
-    fu = np.clip(xs - iu, 0.0, 1.0).astype(np.float32)
-    iu = iu.astype(np.int32)
-    xs = np.asarray(ov)[:, None] + sv * np.arange(b0, b1, dtype=np.float64)[None, :] - blk.v0
-    iv = np.clip(np.floor(xs), 0, nv - 2)
-    fv = np.clip(xs - iv, 0.0, 1.0).astype(np.float32)
-    iv = iv.astype(np.int32)
-    ff = ff.astype(np.float32)[:, None]
-    g = np.float32(1.0) - ff
-    gu = np.float32(1.0) - fu
-    w = np.empty((q, na, 4), np.float32)
-    np.multiply(gu, g, out=w[..., 0])
-    np.multiply(fu, g, out=w[..., 1])
-    np.multiply(gu, ff, out=w[..., 2])
-    np.multiply(fu, ff, out=w[..., 3])
-    cols = np.empty((q, na, 4), np.int32)
-    np.add(iu, (kk.astype(np.int32) * np.int32(nu))[:, None], out=cols[..., 0])
-    np.add(cols[..., 0], 1, out=cols[..., 1])
-    np.add(cols[..., 0], nu, out=cols[..., 2])
-    np.add(cols[..., 0], nu + 1, out=cols[..., 3])
-    X = _csr_times(_indptr(q * na, 4), cols.reshape(-1), w.reshape(-1), nk * nu, data.reshape(nk * nu, nv))
-    c0 = int(iv.min())
-    c1 = int(iv.max()) + 2
-    nc = c1 - c0
-    Xt = np.ascontiguousarray(X.reshape(q, na, nv)[:, :, c0:c1].transpose(0, 2, 1))  # (q, nc, na)
-    wv = np.empty((q, nb, 2), np.float32)
-    np.subtract(np.float32(1.0), fv, out=wv[..., 0])
-    wv[..., 1] = fv
-    cv = np.empty((q, nb, 2), np.int32)
-    np.add(iv, (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None], out=cv[..., 0])
-    np.add(cv[..., 0], 1, out=cv[..., 1])
-    return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), wv.reshape(-1), q * nc,
-                      Xt.reshape(q * nc, na)).reshape(q, nb, na)
+    prep = _PreparedPlanes(plan, blk, ms, rect)
+    return prep.resample(0, len(prep.ms)) if prep.ok else None
 
 
 def _resample_t(plan: ShearWarpPlan, blk: _Block, m: int, rect):
@@ -2022,9 +2054,10 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
         b0, b1 = max(vr[2], cb0), min(vr[3], cb1)
         if a1 > a0 and b1 > b0:
             todo.append((m, a0, a1, b0, b1))
+    prep = _PreparedPlanes(plan, blk, [t[0] for t in todo], crect) if _BATCH_PLANES > 1 else None
     for c in range(0, len(todo), _BATCH_PLANES):
         chunk = todo[c:c + _BATCH_PLANES]
-        Y = _resample_t_batch(plan, blk, [t[0] for t in chunk], crect) if _BATCH_PLANES > 1 else None
+        Y = prep.resample(c, c + len(chunk)) if prep is not None and prep.ok else None
         if Y is not None:
             stats["samples_interpolated"] += Y.size
         for n, (m, a0, a1, b0, b1) in enumerate(chunk):
@@ -2059,6 +2092,8 @@ class _TransposedPlanes:
     def want(self, ms):
         """The planes the slab will ask for, in order (batches are cut from this list)."""
         self.wanted = sorted(set(ms))
+        self._pos = {m: n for n, m in enumerate(self.wanted)}
+        self._prep = None
 
     def __call__(self, m):
         hit = self.cache.get(m)
@@ -2066,11 +2101,20 @@ class _TransposedPlanes:
             if self.keep == 0:
                 del self.cache[m]
             return hit
+        Y = None
         ms = [m]
-        if self.wanted is not None and m in self.wanted:
-            i = self.wanted.index(m)
-            ms = [mm for mm in self.wanted[i:i + _BATCH_PLANES] if mm not in self.cache]
-        Y = _resample_t_batch(self.plan, self.blk, ms, self.rect) if len(ms) > 1 else None
+        i = self._pos.get(m) if self.wanted is not None else None
+        if i is not None:
+            # the next planes of the list that are not resampled yet, consecutive
+            j = i + 1
+            while j < min(i + _BATCH_PLANES, len(self.wanted)) and self.wanted[j] not in self.cache:
+                j += 1
+            ms = self.wanted[i:j]
+            if len(ms) > 1:
+                if self._prep is None:
+                    self._prep = _PreparedPlanes(self.plan, self.blk, self.wanted, self.rect)
+                if self._prep.ok:
+                    Y = self._prep.resample(i, j)
         if Y is None:
             R = _resample_t(self.plan, self.blk, m, self.rect)
             self.stats["samples_interpolated"] += R.size
