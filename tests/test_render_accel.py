@@ -62,6 +62,38 @@ def test_slab_tile_counts_equal_the_per_ray_overlaps(seed):
         np.testing.assert_array_equal(got[s], ref)
 
 
+@settings(max_examples=40, deadline=None)
+@given(az=st.floats(-180, 180), el=st.floats(-80, 80), perspective=st.booleans(), clip=st.booleans())
+def test_vectorised_valid_rectangles_equal_the_per_plane_ones(az, el, perspective, clip):
+    """The slab-wide :meth:`valid_rects` gives every plane's rectangle as :meth:`valid_rect` computes it
+    alone (also in front of and behind the planes, and for a band of rows)."""
+    from voxel_voyage.core.render.geometry import clip_region
+    from voxel_voyage.core.render.shearwarp import NotSupported, ShearWarpPlan
+
+    vol = blob_volume(dtype=np.float32)
+    cam = view_camera(vol, view=None, azimuth_deg=az, elevation_deg=el, size=40, perspective=perspective,
+                      fov_deg=25)
+    box = None
+    if clip:  # a clip box inside the volume: rectangles smaller than the planes
+        corner = vol.affine[:3, :3] @ (np.array(vol.shape) - 1.0) + vol.affine[:3, 3]
+        lo, hi = np.minimum(vol.affine[:3, 3], corner), np.maximum(vol.affine[:3, 3], corner)
+        box = (tuple(lo + 0.2 * (hi - lo)), tuple(lo + 0.7 * (hi - lo)))
+    region = clip_region(vol, clip_box_mm=box)
+    try:
+        plan = ShearWarpPlan(vol, cam, region, 0.7)
+    except NotSupported:
+        return
+    fresh = ShearWarpPlan(vol, cam, region, 0.7)
+    m0, m1 = plan.m_lo - 2, plan.m_hi + 2
+    assert plan.valid_rects(m0, m1) == [fresh.valid_rect(m) for m in range(m0, m1)]
+    assert [plan.valid_rect(m) for m in range(m0, m1)] == [fresh.valid_rect(m) for m in range(m0, m1)]
+    half = (plan.NA // plan.tile // 2) * plan.tile
+    if half > 0:
+        band = plan.band(0, half)  # rows of its own: remembered rectangles of the whole plan do not apply
+        assert band.valid_rects(m0, m1) == [fresh.band(0, half).valid_rect(m) for m in range(m0, m1)]
+    assert plan.valid_rects(5, 5) == []
+
+
 def test_reclassifying_after_a_tf_change_reads_no_voxels(colon):
     vol, _ = colon
     g = brick_grid(vol.voxels, brick=8)

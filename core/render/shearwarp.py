@@ -430,6 +430,7 @@ class ShearWarpPlan:
         import copy
 
         b = copy.copy(self)
+        b.__dict__.pop("_valid_rects", None)  # they depend on the rows
         r0, r1 = a_lo - h_lo, a_hi + h_hi
         b.U0 = self.U0 + r0 * self.hu
         b.NA = r1 - r0
@@ -452,8 +453,31 @@ class ShearWarpPlan:
             b.m_lo = b.m_hi = 0
         return b
 
+    def valid_rects(self, m0: int, m1: int) -> list:
+        """:meth:`valid_rect` of planes m0..m1 - 1 in one vectorised pass (also remembered for it)."""
+        ms = np.arange(m0, m1)
+        if ms.size == 0:
+            return []
+        ou, su, ov, sv = self.plane_map(self.P_of(ms))
+        lo, hi = self.lo_uvp, self.hi_uvp
+        a0 = np.maximum(0, np.ceil((lo[0] - ou) / su - 1e-9)).astype(np.int64)
+        a1 = np.minimum(self.NA, np.floor((hi[0] - ou) / su + 1e-9).astype(np.int64) + 1)
+        b0 = np.maximum(0, np.ceil((lo[1] - ov) / sv - 1e-9)).astype(np.int64)
+        b1 = np.minimum(self.NB, np.floor((hi[1] - ov) / sv + 1e-9).astype(np.int64) + 1)
+        empty = (a1 <= a0) | (b1 <= b0) | (ms < self.m_lo) | (ms >= self.m_hi)
+        rects = np.where(empty[:, None], 0, np.stack([a0, a1, b0, b1], axis=1)).tolist()
+        out = [tuple(r) for r in rects]
+        cache = self.__dict__.setdefault("_valid_rects", {})
+        if len(cache) > 4096:
+            cache.clear()
+        cache.update(zip(ms.tolist(), out))
+        return out
+
     def valid_rect(self, m):
         """(a0, a1, b0, b1): intermediate pixels whose sample on plane m lies in the region's index box."""
+        hit = self.__dict__.get("_valid_rects", {}).get(m)
+        if hit is not None:
+            return hit
         if m < self.m_lo or m >= self.m_hi:
             return (0, 0, 0, 0)
         P = float(self.P_of(m))
@@ -1711,7 +1735,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             focus_seen |= tf_ & active
             level = np.where(tf_, level, np.maximum(level, int(importance.context_level)))
         interior = (t_mf_max <= m0) & (t_me_min >= m1)
-        rects_m = [plan.valid_rect(m) for m in range(m0, m1)]
+        rects_m = plan.valid_rects(m0 - 1, m1)[1:]  # the plane in front too: previous-sample modes ask for it
         rects_m = [r for r in rects_m if r[1] > r[0]]
         if not rects_m:
             continue
