@@ -62,6 +62,37 @@ def test_slab_tile_counts_equal_the_per_ray_overlaps(seed):
         np.testing.assert_array_equal(got[s], ref)
 
 
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), overhead=st.sampled_from([0.0, 3.0, 20.0, float("inf")]))
+def test_cover_boxes_are_tight_disjoint_and_cover_every_active_tile(seed, overhead):
+    from voxel_voyage.core.render.shearwarp import _cover_boxes, _split_regions
+
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(1, 14)), int(rng.integers(1, 14)))
+    active = rng.random(shape) < rng.uniform(0.05, 0.9)
+    if rng.random() < 0.3:  # an L-shaped blob, where one cut pays
+        active[:] = False
+        active[: shape[0] // 2 + 1, :] = True
+        active[:, : shape[1] // 2 + 1] = True
+    boxes = _cover_boxes(active, overhead)
+    cover = np.zeros(shape, int)
+    for a0, a1, b0, b1 in boxes:
+        sub = active[a0:a1, b0:b1]
+        assert sub[0].any() and sub[-1].any() and sub[:, 0].any() and sub[:, -1].any()  # tight
+        cover[a0:a1, b0:b1] += 1
+    assert cover.max(initial=0) <= 1  # disjoint
+    assert np.all(cover[active] == 1)  # every active tile composited once
+    area = sum((a1 - a0) * (b1 - b0) for a0, a1, b0, b1 in boxes)
+    base = _split_regions(active)
+    base_area = sum((a1 - a0) * (b1 - b0) for a0, a1, b0, b1 in base)
+    assert area <= base_area
+    if overhead == float("inf"):
+        assert sorted(boxes) == sorted(base)  # no cut pays: the gap-separated boxes
+    else:
+        # every extra box saved more than it costs
+        assert base_area - area >= (len(boxes) - len(base)) * overhead
+
+
 @settings(max_examples=40, deadline=None)
 @given(az=st.floats(-180, 180), el=st.floats(-80, 80), perspective=st.booleans(), clip=st.booleans())
 def test_vectorised_valid_rectangles_equal_the_per_plane_ones(az, el, perspective, clip):

@@ -1740,7 +1740,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         if not rects_m:
             continue
         done = np.zeros((NTa, NTb), bool)
-        for (ta0, ta1, tb0, tb1) in _split_regions(active):
+        overhead = REGION_OVERHEAD_TILES / max(float(getattr(mode, "cost", 10.0)), 1.0)
+        for (ta0, ta1, tb0, tb1) in _cover_boxes(active, overhead):
             act_r = np.zeros_like(active)
             act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
             _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
@@ -1803,6 +1804,70 @@ def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
          + np.cumsum(inside, axis=1)[:, :nbd] * bounds[None, :])
     cnt = np.rint(np.diff(G, axis=1)).astype(np.int64)  # (n_t, slabs)
     return cnt.T.reshape(nbd - 1, nta, ntb)
+
+
+#: one more region of a slab costs about this many tiles of work of a mode of cost 1 (per-plane calls,
+#: a block of its own), so a cut must save more than REGION_OVERHEAD_TILES / mode.cost tiles
+REGION_OVERHEAD_TILES = 1500.0
+
+
+def _cover_boxes(active, overhead_tiles: float):
+    """Disjoint tile boxes (ta0, ta1, tb0, tb1) covering the active tiles, for dense compositing.
+
+    Start from the boxes of :func:`_split_regions` (runs without a gap) and cut a box in two at the
+    row or column that leaves the least area in the two bounding boxes, while that saves more
+    tiles than ``overhead_tiles`` (what one more region costs).  Terminated rays and empty bricks
+    inside a box are otherwise composited for nothing (a sixth of the samples with CT-Bone).
+    """
+    out = []
+    stack = list(_split_regions(active))
+    while stack:
+        a0, a1, b0, b1 = stack.pop()
+        sub = active[a0:a1, b0:b1]
+        h, w = sub.shape
+        area = h * w
+        best = None
+        for axis in (0, 1):
+            m = sub if axis == 0 else sub.T
+            n_cut = m.shape[0]
+            if n_cut < 2:
+                continue
+            fwd = np.logical_or.accumulate(m, axis=0)  # lines 0..r have an active tile in this column
+            bwd = np.logical_or.accumulate(m[::-1], axis=0)[::-1]  # lines r..end
+            rows = np.flatnonzero(m.any(axis=1))
+            r = np.arange(1, n_cut)
+            # lines of each part: from its first to its last line with an active tile
+            last_before = np.maximum.accumulate(np.where(m.any(axis=1), np.arange(n_cut), -1))[r - 1]
+            first_after = np.minimum.accumulate(np.where(m.any(axis=1), np.arange(n_cut), n_cut)[::-1])[::-1][r]
+            top_len = np.where(last_before >= 0, last_before - int(rows[0]) + 1, 0)
+            bot_len = np.where(first_after < n_cut, int(rows[-1]) - first_after + 1, 0)
+            top_w = _span(fwd[r - 1])
+            bot_w = _span(bwd[r])
+            save = area - top_len * top_w - bot_len * bot_w
+            k = int(np.argmax(save))
+            if best is None or save[k] > best[0]:
+                best = (int(save[k]), axis, int(r[k]))
+        if best is None or best[0] <= overhead_tiles:
+            out.append((a0, a1, b0, b1))
+            continue
+        _, axis, r = best
+        parts = [(a0, a0 + r, b0, b1), (a0 + r, a1, b0, b1)] if axis == 0 else \
+            [(a0, a1, b0, b0 + r), (a0, a1, b0 + r, b1)]
+        for (p0, p1, q0, q1) in parts:
+            part = active[p0:p1, q0:q1]
+            ra = np.flatnonzero(part.any(axis=1))
+            rb = np.flatnonzero(part.any(axis=0))
+            if ra.size:
+                stack.append((p0 + int(ra[0]), p0 + int(ra[-1]) + 1, q0 + int(rb[0]), q0 + int(rb[-1]) + 1))
+    return out
+
+
+def _span(flags) -> np.ndarray:
+    """Per row of ``flags`` (k, n): last - first + 1 over its True entries (0 where none)."""
+    anyf = flags.any(axis=1)
+    first = np.argmax(flags, axis=1)
+    last = flags.shape[1] - 1 - np.argmax(flags[:, ::-1], axis=1)
+    return np.where(anyf, last - first + 1, 0)
 
 
 def _split_regions(active, gap: int = 1):
