@@ -211,7 +211,8 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     intermediate_scale : shear-warp intermediate pixel spacing multiplier (None: automatic)
     threads : worker threads of the slice-order engine (default 1: row bands on two threads measured
         0.8-1.0x the one-thread speed on the 2-core bench machine, see docs/accuracy.md)
-    processes : forked worker processes of the slice-order engine, one row band each (see
+    processes : forked worker processes of the slice-order engine: they share the slabs for the
+        order-free modes (MIP, MinIP, X-ray, average) and one row band each for compositing (see
         :mod:`.parallel`); None: automatic, up to :data:`~.parallel.AUTO_MAX_PROCESSES` on large
         renders where forking is safe (Linux, outside Blender), else 1.  Where the platform cannot
         fork, a number above 1 renders in one process (``stats["processes"]`` says what ran).

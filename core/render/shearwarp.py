@@ -1392,8 +1392,9 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         active (None: decide by an operation-count model of the mode)
     threads : split the intermediate image into this many row bands rendered concurrently (numpy
         releases the GIL inside its array loops)
-    processes : split it into this many row bands rendered by forked processes instead (see
-        :mod:`.parallel`; overrides ``threads``; None: :func:`.parallel.choose_processes` decides)
+    processes : render with this many forked processes instead (see :mod:`.parallel`; overrides
+        ``threads``; None: :func:`.parallel.choose_processes` decides): they take slabs from a shared
+        queue in order-free modes (:func:`_run_depth_split`), one row band each otherwise
     """
     t_start = time.perf_counter()
     nearest = interpolation == "nearest"
