@@ -16,8 +16,8 @@ plots ``docs/img/render_*.png``:
    (2 threads, auto-adjust off, same view, image size and sample
    distance): time ratio (best of N wall-clock runs, CPU time too, children's
    included) and image difference; ours renders with its default, two forked
-   row bands on this machine (``--processes``), and is also timed in one
-   process in the same run; early termination + skipping sample reduction
+   processes on this machine (``--processes``: slabs for MIP and MinIP, row
+   bands for compositing), and is also timed in one process in the same run; early termination + skipping sample reduction
    with CT-Colon-Wall.
 2. Step size vs RMS error against a fine-step reference (the ray caster at
    1/8 mm with exact path coverage) vs time, per mode, with and without
@@ -184,9 +184,15 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
     obl = dict(view=None, azimuth_deg=30, elevation_deg=20)
     cam_ap = view_camera(vol, view="ap", size=size)
     cam_obl = view_camera(vol, size=size, **obl)
-    # axis-aligned MIP against one pass of np.max over the voxels
-    _, t_np, _ = best_of(lambda: vol.voxels.max(axis=1), repeats)
-    res, t, c = best_of(lambda: render(vol, camera=cam_ap, mode="mip"), repeats)
+    # axis-aligned MIP against one pass of np.max over the voxels: both take tens of milliseconds, so
+    # they alternate, more often than the long cases (the machine's speed drifts within seconds)
+    t_np = t = c = None
+    for _ in range(max(repeats, 7)):
+        _, tn, _ = best_of(lambda: vol.voxels.max(axis=1), 1)
+        res, tr, cr = best_of(lambda: render(vol, camera=cam_ap, mode="mip"), 1)
+        t_np = tn if t_np is None else min(t_np, tn)
+        if t is None or tr < t:
+            t, c = tr, cr
     rows.append({"volume": label, "case": "axis-aligned MIP (AP)", "ours_s": f"{t:.3f}", "ours_cpu_s": f"{c:.3f}",
                  "reference": "np.max(axis=1)", "ref_s": f"{t_np:.3f}", "ratio": f"{t / t_np:.2f}",
                  "target": "<= 2.0", "met": t / t_np <= 2.0, "samples": res.stats["samples"]})
