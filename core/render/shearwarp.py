@@ -1506,15 +1506,29 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
             futs = [pool.submit(call, j) for j in jobs]
             for fut in futs:
                 fut.result()
-    fm = None
+    parts = []
     for job in jobs:
         a_lo, a_hi = job["rows"]
-        lo, hi = a_lo - job["halo"], a_hi + (plan.tile if a_hi < plan.NA else 0)
-        for k, val in job["stats"].items():
+        parts.append((job["stats"], (a_lo - job["halo"], a_hi + (plan.tile if a_hi < plan.NA else 0))))
+    _merge_worker_stats(stats, parts, (plan.NA, plan.NB))
+
+
+def _merge_worker_stats(stats, parts, shape) -> None:
+    """Add the workers' counters into ``stats`` and OR their importance focus masks.
+
+    ``parts``: (worker stats, rows) pairs, rows = (lo, hi) of the image the worker's mask covers, or
+    None for a mask of the whole (``shape``) image.
+    """
+    fm = None
+    for sub, rows in parts:
+        for k, val in sub.items():
             if k == "focus_mask_int":
                 if fm is None:
-                    fm = np.zeros((plan.NA, plan.NB), bool)
-                fm[lo:hi] |= val
+                    fm = np.zeros(shape, bool)
+                if rows is None:
+                    fm |= val
+                else:
+                    fm[rows[0]:rows[1]] |= val
             elif isinstance(val, (int, np.integer)):
                 stats[k] = stats.get(k, 0) + int(val)
     if fm is not None:
@@ -1524,10 +1538,10 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
 
 
 def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: int):
-    """Order-free modes (MIP, MinIP): forked workers take whole slabs from a shared queue.
+    """Order-free modes (MIP, MinIP, X-ray, average): forked workers take whole slabs from a shared queue.
 
     Each worker keeps its own partial state over the whole intermediate image and the partial
-    states are combined at the end (:meth:`~.modes.MIP.combine`).  Unlike row bands, no plane is
+    states are combined at the end (``mode.combine``: maximum, minimum or sums).  Unlike row bands, no plane is
     resampled by two workers, so the per-plane work is not repeated, and a worker that runs faster
     (the two cores of a shared machine often do not run alike) simply takes more slabs.  Skipping
     stays exact: a worker skips a brick only when its own partial maximum already reaches the
@@ -1553,17 +1567,7 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     stats["processes"] = 1 + info["forked"]
     for p_st in partial:
         mode.combine(st, p_st)
-    fm = None
-    for res in results:
-        for k, val in res.items():
-            if k == "focus_mask_int":
-                fm = val if fm is None else (fm | val)
-            elif isinstance(val, (int, np.integer)):
-                stats[k] = stats.get(k, 0) + int(val)
-    if fm is not None:
-        stats["focus_mask_int"] = fm
-    stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"]
-                                     - stats["samples_skipped"] - stats["samples_terminated"])
+    _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
 
 
 def _bands(plan, threads: int):
