@@ -1012,7 +1012,7 @@ class _PlaneContext(SampleContext):
     """
 
     def __init__(self, plan, G, Rp, R, Rn, scale_u, scale_v, depth_c, km=1, dense=None, rel=None, pix=None,
-                 transposed: bool = False, state_transposed: bool = False):
+                 transposed: bool = False, state_transposed: bool = False, block_rows: int = 0):
         self.plan = plan
         self.transposed = bool(transposed)  # planes are (nb, na): a runs along the rows' contiguous axis
         # the samples themselves are laid out (b, a) like the planes: dense=(w_s, b offset, a offset, -, -)
@@ -1026,7 +1026,7 @@ class _PlaneContext(SampleContext):
         self.kb = max(1, int(round(1.0 / scale_v))) if scale_v < 1 else 1
         self.km = km
         self._dense = dense
-        self._n_block = 0  # samples in the dense block (set by the caller that knows it)
+        self._block_rows = int(block_rows)  # rows of the dense sample block (0: not known)
         self._rel = rel
         self._pix = pix
         self._c = depth_c
@@ -1062,9 +1062,8 @@ class _PlaneContext(SampleContext):
             return None
         R = self.R
         w_s, r_off, c_off, _, _ = self._dense
-        n_s = sel.size
-        h_s = -(-int(self._n_block) // w_s) if self._n_block else 0
-        if h_s == 0 or n_s * _DENSE_GRADIENT_SHARE < h_s * w_s:
+        h_s = self._block_rows
+        if h_s == 0 or sel.size * _DENSE_GRADIENT_SHARE < h_s * w_s:
             return None
         ka, kb = self.ka, self.kb
         if r_off < kb or c_off < ka or r_off + h_s + kb > R.shape[0] or c_off + w_s + ka > R.shape[1]:
@@ -1839,11 +1838,13 @@ def _cover_boxes(active, overhead_tiles: float):
                 continue
             fwd = np.logical_or.accumulate(m, axis=0)  # lines 0..r have an active tile in this column
             bwd = np.logical_or.accumulate(m[::-1], axis=0)[::-1]  # lines r..end
-            rows = np.flatnonzero(m.any(axis=1))
+            line_any = m.any(axis=1)
+            rows = np.flatnonzero(line_any)
             r = np.arange(1, n_cut)
             # lines of each part: from its first to its last line with an active tile
-            last_before = np.maximum.accumulate(np.where(m.any(axis=1), np.arange(n_cut), -1))[r - 1]
-            first_after = np.minimum.accumulate(np.where(m.any(axis=1), np.arange(n_cut), n_cut)[::-1])[::-1][r]
+            idx = np.arange(n_cut)
+            last_before = np.maximum.accumulate(np.where(line_any, idx, -1))[r - 1]
+            first_after = np.minimum.accumulate(np.where(line_any, idx, n_cut)[::-1])[::-1][r]
             top_len = np.where(last_before >= 0, last_before - int(rows[0]) + 1, 0)
             bot_len = np.where(first_after < n_cut, int(rows[-1]) - first_after + 1, 0)
             top_w = _span(fwd[r - 1])
@@ -2100,8 +2101,8 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         Rn = plane(m + km)
         ou, su, ov, sv = plan.plane_map(float(plan.P_of(m)))
         ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
-                            dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True)
-        ctx._n_block = (a1 - a0) * (b1 - b0)
+                            dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True,
+                            block_rows=b1 - b0)
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += (a1 - a0) * (b1 - b0)
     for k, arr in st.items():
