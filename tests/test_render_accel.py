@@ -202,6 +202,36 @@ def test_mip_skipping_leaves_out_bricks_below_the_maximum_so_far(colon):
         assert b.stats["samples"] + b.stats["samples_skipped"] == a.stats["samples"], engine
 
 
+def test_mip_slabs_with_the_highest_bricks_go_first(colon):
+    """A bright layer at the back of every ray: front to back nothing could be skipped before it, but
+    the slice-order engine renders MIP/MinIP slabs by brick score, finds the maximum first and skips
+    the rest; the image is that of brute force (max and min do not depend on the order)."""
+    from voxel_voyage.core.render.shearwarp import _slab_order
+
+    vol, _ = colon
+    vox = vol.voxels.copy()
+    vox[:, -6:, :] = 3000  # the posterior rows: the back of AP rays
+    bright = Volume(vox, spacing_mm=vol.spacing_mm, origin_mm=vol.origin_mm, direction=vol.direction)
+    cam = view_camera(bright, view=None, azimuth_deg=0, elevation_deg=0, size=40)
+    a = render(bright, camera=cam, mode="mip", engine="shearwarp", step_mm=2.0, skipping=False, processes=1)
+    b = render(bright, camera=cam, mode="mip", engine="shearwarp", step_mm=2.0, skipping=True, processes=1)
+    np.testing.assert_array_equal(b.image, a.image)
+    assert b.stats["samples"] < 0.5 * a.stats["samples"]
+    # the order itself: descending mean brick score, and front to back for compositing modes
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.geometry import clip_region
+    from voxel_voyage.core.render.shearwarp import ShearWarpPlan, _slab_ranges
+
+    plan = ShearWarpPlan(bright, cam, clip_region(bright), 2.0)
+    grid = brick_grid(bright.voxels, brick=8)
+    ms, starts, ends = _slab_ranges(plan, build_mode("mip", classifier=None), 8)
+    S = np.ascontiguousarray(np.transpose(grid.vmax, plan.perm))
+    order = _slab_order(plan, build_mode("mip", classifier=None), S, ms, starts, ends, 8)
+    assert sorted(order) == list(range(starts.size)) and order[0] == starts.size - 1  # the bright back first
+    dvr = build_mode("dvr", classifier=ramp_classifier(-600, 400, 0.2))
+    assert _slab_order(plan, dvr, S, ms, starts, ends, 8) == list(range(starts.size))
+
+
 def test_stats_add_up(colon):
     vol, _ = colon
     cam = view_camera(vol, view="ap", size=40)

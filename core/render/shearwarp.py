@@ -1546,14 +1546,18 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     stays exact: a worker skips a brick only when its own partial maximum already reaches the
     brick's largest value, and the combined maximum is at least that.
     """
-    brick = kw["bricks"].brick if kw.get("bricks") is not None else 8
-    n_slabs = int(_slab_ranges(plan, mode, brick)[1].size)
+    bricks = kw.get("bricks")
+    brick = bricks.brick if bricks is not None else 8
+    ms, starts, ends = _slab_ranges(plan, mode, brick)
+    score = mode.brick_score(bricks) if (kw.get("skipping") and bricks is not None) else None
+    S_uvp = None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+    order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
     stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
     partial = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes - 1)]
     for p_st in partial:
         for k, v in st.items():
             p_st[k][...] = v
-    with parallel.WorkQueue(range(n_slabs)) as queue:
+    with parallel.WorkQueue(order) as queue:
 
         def job(n):
             sub_stats = {k: 0 for k in _BAND_STATS}
@@ -1603,6 +1607,28 @@ def _slab_ranges(plan, mode, brick: int):
     starts = np.concatenate([[0], cuts]).astype(np.int64)
     ends = np.concatenate([cuts, [ms.size]]).astype(np.int64)
     return ms, starts, ends
+
+
+def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
+    """The order to render the slabs in: front to back, except for order-free modes that skip by a
+    running value (MIP, MinIP), which take the slabs with the highest brick scores first.
+
+    A ray's maximum is then mostly found early, and the bricks it passes later, in front of and
+    behind the body, fall below it and are skipped (front to back, the air in front of the body
+    is sampled before any maximum exists).  The image does not depend on the order.
+    """
+    n = int(starts.size)
+    if S_uvp is None or not getattr(mode, "order_free", False) or mode.skip_measure(mode.init_state((1, 1))) is None:
+        return list(range(n))
+    n_bp = S_uvp.shape[2]
+    lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
+    score = np.empty(n)
+    for si in range(n):
+        P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
+        b0, b1 = (np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int))
+        layers = S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
+        score[si] = float(np.mean(layers))
+    return [int(i) for i in np.argsort(-score, kind="stable")]
 
 
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
@@ -1660,7 +1686,9 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     grad_margin = max(1, int(round(1.0 / smin))) if smin < 1 else 1
     bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
     cnt_slabs = _slab_tile_counts(mf, me, bounds, T)
-    for si in (range(n_slabs) if slab_ids is None else slab_ids):
+    if slab_ids is None:
+        slab_ids = _slab_order(plan, mode, S_uvp, ms, starts, ends, B)
+    for si in slab_ids:
         if not 0 <= si < n_slabs:
             raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
         m0 = int(ms[starts[si]])
@@ -1744,8 +1772,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         if not rects_m:
             continue
         done = np.zeros((NTa, NTb), bool)
-        overhead = REGION_OVERHEAD_TILES / max(float(getattr(mode, "cost", 10.0)), 1.0)
-        for (ta0, ta1, tb0, tb1) in _cover_boxes(active, overhead):
+        for (ta0, ta1, tb0, tb1) in _cover_boxes(active, REGION_OVERHEAD_TILES):
             act_r = np.zeros_like(active)
             act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
             _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
@@ -1810,9 +1837,10 @@ def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
     return cnt.T.reshape(nbd - 1, nta, ntb)
 
 
-#: one more region of a slab costs about this many tiles of work of a mode of cost 1 (per-plane calls,
-#: a block of its own), so a cut must save more than REGION_OVERHEAD_TILES / mode.cost tiles
-REGION_OVERHEAD_TILES = 1500.0
+#: one more region of a slab costs about as much as compositing this many more tiles (its own block,
+#: per-plane calls); per-region and per-tile costs grow alike with a mode's work per sample, so one
+#: number serves every mode (measured best between 100 and 300 for MIP, CT-Bone and CT-Colon-Wall)
+REGION_OVERHEAD_TILES = 120.0
 
 
 def _cover_boxes(active, overhead_tiles: float):
