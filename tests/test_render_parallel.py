@@ -102,6 +102,45 @@ def test_order_free_modes_split_the_slabs_between_processes(colon, mode):
     np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
 
 
+def test_a_peer_state_lets_a_worker_skip_more_without_changing_the_merged_image(colon, monkeypatch):
+    """What a slab-sharing worker gains from the other workers' partial maxima, without forking: a
+    peer that already holds the final maxima lets the worker skip more, and max-merging their states
+    still gives the whole image."""
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.bricks import brick_grid
+    from voxel_voyage.core.render.geometry import clip_region
+    from voxel_voyage.core.render import shearwarp
+    from voxel_voyage.core.render.shearwarp import _BAND_STATS, ShearWarpPlan, _run_slabs
+
+    monkeypatch.setattr(shearwarp, "REGION_OVERHEAD_TILES", 0.0)  # a small image: let single tiles count
+    vol, _ = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    mode = build_mode("mip", classifier=None)
+    plan = ShearWarpPlan(vol, cam, clip_region(vol), 1.0, plane_offset=mode.plane_offset)
+    kw = dict(interpolation="linear", skipping=True, bricks=brick_grid(vol.voxels, brick=8), beta=None,
+              importance=None, labels=None, focus_labels=None, dense_fraction=None, progress=None)
+
+    def run(**extra):
+        st = mode.init_state((plan.NA, plan.NB))
+        stats = {k: 0 for k in _BAND_STATS}
+        _run_slabs(plan, vol, mode, st, stats, **kw, **extra)
+        return st, stats
+
+    whole, s_whole = run()
+    n = s_whole["slabs"]
+    assert n >= 4
+    front = list(range(n // 2))  # the front slabs: air before the body, where a worker alone has no maximum yet
+    alone, s_alone = run(slab_ids=front)
+    helped, s_helped = run(slab_ids=front, peer_states=[whole])
+    assert s_alone["slabs"] == s_helped["slabs"] == len(front)
+    assert s_helped["samples"] < s_alone["samples"]
+    # what the helped worker left out could not raise any maximum
+    np.testing.assert_array_equal(np.maximum(whole["acc"], helped["acc"]), whole["acc"])
+    np.testing.assert_array_equal(np.maximum(whole["acc"], alone["acc"]), whole["acc"])
+    with pytest.raises(ValueError, match="slab 99 of a plan"):
+        run(slab_ids=[99])
+
+
 def test_front_to_back_compositing_does_not_claim_to_be_order_free():
     from voxel_voyage.core.render.api import build_mode
 

@@ -1553,23 +1553,27 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     S_uvp = None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
     order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
     stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
-    partial = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes - 1)]
-    for p_st in partial:
+    # every worker's state is shared, so that each can skip by the others' partial maxima as well
+    states = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes)]
+    for w_st in states:
         for k, v in st.items():
-            p_st[k][...] = v
+            w_st[k][...] = v
     with parallel.WorkQueue(order) as queue:
 
         def job(n):
             sub_stats = {k: 0 for k in _BAND_STATS}
-            _run_slabs(plan, volume, mode, st if n == 0 else partial[n - 1], sub_stats,
-                       progress=progress if n == 0 else None, slab_ids=queue, count_brute_force=False, **kw)
+            peers = [w_st for i, w_st in enumerate(states) if i != n]
+            _run_slabs(plan, volume, mode, states[n], sub_stats, progress=progress if n == 0 else None,
+                       slab_ids=queue, count_brute_force=False, peer_states=peers, **kw)
             return sub_stats
 
         info = {}
         results = parallel.run_forked([(lambda n=n: job(n)) for n in range(processes)], info=info)
     stats["processes"] = 1 + info["forked"]
-    for p_st in partial:
-        mode.combine(st, p_st)
+    for k, v in st.items():
+        v[...] = states[0][k]
+    for w_st in states[1:]:
+        mode.combine(st, w_st)
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
 
 
@@ -1632,9 +1636,11 @@ def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
 
 
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
-               focus_labels, dense_fraction, progress, slab_ids=None, count_brute_force: bool = True):
+               focus_labels, dense_fraction, progress, slab_ids=None, count_brute_force: bool = True,
+               peer_states=()):
     """Composite the slabs of ``plan`` into ``st`` front to back (``slab_ids``: only these, in this order;
-    order-free modes only, see :func:`_run_depth_split`)."""
+    ``peer_states``: the states other workers fill with other slabs of the same rays; order-free modes
+    only, see :func:`_run_depth_split`)."""
     vox = volume.voxels
     nearest = interpolation == "nearest"
     NA, NB, T = plan.NA, plan.NB, plan.tile
@@ -1730,6 +1736,12 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             S2 = S_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
             tmax = _range_max(S2, bu_lo, bu_hi, bv_lo, bv_hi)
             meas = mode.skip_measure(st)
+            if meas is not None and peer_states:
+                # other workers' partial states of the same rays bound the final value too (MIP: their
+                # maxima are maxima of samples of these rays); they only grow, so a stale read is safe
+                meas = meas.copy()
+                for peer in peer_states:
+                    np.maximum(meas, mode.skip_measure(peer), out=meas)
             if meas is None:
                 needs = tmax > 0.5
             else:
