@@ -1415,18 +1415,17 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         kw = dict(interpolation=interpolation, skipping=skipping, bricks=bricks, beta=beta, importance=importance,
                   labels=labels, focus_labels=focus_labels, dense_fraction=dense_fraction)
         processes = parallel.choose_processes(processes, int(np.maximum(plan.me - plan.mf, 0).sum()))
-        if processes > 1:
-            bands = _bands(plan, processes)
-        else:
-            bands = _bands(plan, threads * band_split)
         if processes > 1 and getattr(mode, "order_free", False) and plan.m_hi > plan.m_lo:
             _run_depth_split(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
-        elif len(bands) == 1:
-            _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
+            stats["threads"] = 1
         else:
-            _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
-                       processes=processes > 1, threads=threads)
-        stats["threads"] = 1 if processes > 1 else len(bands)
+            bands = _bands(plan, processes if processes > 1 else threads * band_split)
+            if len(bands) == 1:
+                _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
+            else:
+                _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
+                           processes=processes > 1, threads=threads)
+            stats["threads"] = 1 if processes > 1 else len(bands)
         stats.setdefault("processes", 1)  # _run_bands records how many processes really rendered
     res = mode.finish(st)
     a, b = plan.final_coords()
@@ -1549,8 +1548,7 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     bricks = kw.get("bricks")
     brick = bricks.brick if bricks is not None else 8
     ms, starts, ends = _slab_ranges(plan, mode, brick)
-    score = mode.brick_score(bricks) if (kw.get("skipping") and bricks is not None) else None
-    S_uvp = None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+    S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
     order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
     stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
     # every worker's state is shared, so that each can skip by the others' partial maxima as well
@@ -1613,6 +1611,12 @@ def _slab_ranges(plan, mode, brick: int):
     return ms, starts, ends
 
 
+def _brick_scores_uvp(plan, mode, bricks, skipping):
+    """The mode's brick scores in (u, v, p) order, or None where nothing is skipped."""
+    score = mode.brick_score(bricks) if (skipping and bricks is not None) else None
+    return None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+
+
 def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
     """The order to render the slabs in: front to back, except for order-free modes that skip by a
     running value (MIP, MinIP), which take the slabs with the highest brick scores first.
@@ -1622,7 +1626,8 @@ def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
     is sampled before any maximum exists).  The image does not depend on the order.
     """
     n = int(starts.size)
-    if S_uvp is None or not getattr(mode, "order_free", False) or mode.skip_measure(mode.init_state((1, 1))) is None:
+    # modes that skip by a running value override skip_measure (X-ray's skipping does not depend on it)
+    if S_uvp is None or not getattr(mode, "order_free", False) or type(mode).skip_measure is Mode.skip_measure:
         return list(range(n))
     n_bp = S_uvp.shape[2]
     lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
@@ -1663,8 +1668,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 .reshape(NTa * NTb, T * T))
     st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
     B = bricks.brick if bricks is not None else 8
-    score = mode.brick_score(bricks) if (skipping and bricks is not None) else None
-    S_uvp = None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+    S_uvp = _brick_scores_uvp(plan, mode, bricks, skipping)
     focus_uvp = None
     if importance is not None and bricks is not None:
         fb = importance.focus_bricks(bricks, volume, focus_labels)
