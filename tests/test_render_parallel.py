@@ -172,6 +172,145 @@ def test_a_work_queue_hands_each_task_to_exactly_one_process():
     _assert_no_children_left()
 
 
+@needs_fork
+def test_shaded_composite_splits_the_depth_between_processes(colon):
+    """Shaded DVR hands runs of consecutive slabs to the workers and merges them front to back with
+    the over operator: without early termination the image of one process (float rounding); with it,
+    rays behind another run may go on a little longer, so pixels move by less than 1 - threshold."""
+    vol, _ = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
+    kw = dict(mode="dvr", tf=cls, step_mm=0.5, shading="post")
+    for et in (None, 0.99):
+        one = render(vol, camera=cam, processes=1, early_termination=et, **kw)
+        two = render(vol, camera=cam, processes=2, early_termination=et, **kw)
+        assert two.stats["processes"] == 2
+        assert two.stats["depth_runs"] >= 2
+        assert two.stats["slabs"] == one.stats["slabs"] > 2  # every slab rendered once
+        assert two.stats["samples_brute_force"] == one.stats["samples_brute_force"]
+        if et is None:
+            np.testing.assert_allclose(two.image, one.image, rtol=1e-5, atol=1e-5)
+            assert two.stats["samples"] == one.stats["samples"]
+        else:
+            assert one.stats["rays_terminated_early"] > 0  # the case is real
+            assert np.abs(two.image - one.image).max() <= (1.0 - et) + 1e-5
+            assert one.stats["samples"] <= two.stats["samples"] <= two.stats["samples_brute_force"]
+            assert two.stats["rays_terminated_early"] > 0
+
+
+@needs_fork
+def test_depth_runs_are_taken_only_where_they_pay(colon):
+    """Row bands stay for unshaded DVR, with beta-acceleration, and where an opacity lower bound says
+    most bricks lie behind what stops the rays (the runs behind could not know it)."""
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.bricks import brick_grid
+
+    vol, _ = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    clear = ramp_classifier(-300, 200, 0.05, shading={"enabled": True})
+    dense = ramp_classifier(-1100, -1050, 1.0, step_edge=True, shading={"enabled": True})  # opaque fog, air too
+    base = dict(mode="dvr", step_mm=1.0, processes=2)
+    assert "depth_runs" in render(vol, camera=cam, tf=clear, shading="post", **base).stats
+    assert "depth_runs" not in render(vol, camera=cam, tf=clear, shading=None, **base).stats
+    assert "depth_runs" not in render(vol, camera=cam, tf=clear, shading="post", beta=4, **base).stats
+    assert "depth_runs" not in render(vol, camera=cam, tf=dense, shading="post", **base).stats
+    grid = brick_grid(vol.voxels, brick=8)
+    mode_dense = build_mode("dvr", classifier=dense, shading="post")
+    mode_clear = build_mode("dvr", classifier=clear, shading="post")
+    for axis in range(3):
+        for sigma in (1.0, -1.0):
+            assert mode_dense.occluded_share(grid, axis, sigma, 8.0) > 0.5
+            assert mode_clear.occluded_share(grid, axis, sigma, 8.0) < 0.3
+    assert build_mode("dvr", classifier=dense, early_termination=None).occluded_share(grid, 0, 1.0, 8.0) == 0.0
+
+
+def test_the_occluded_share_counts_the_bricks_behind_an_opaque_layer():
+    """Analytic case: bricks 8 mm deep, opacity 0.5 per mm (extinction ln 2 per mm) from 0 HU up.  One
+    brick of 100 HU alone has optical depth 8 ln 2 = 5.5 > -ln(1 - 0.99), so everything behind it
+    is occluded; bricks that also hold air (least extinction 0) matter but bound nothing."""
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.bricks import BrickGrid
+
+    cls = ramp_classifier(0.0, 1.0, 0.5, step_edge=True)
+    vmax = np.full((3, 3, 6), 100.0, np.float32)
+    vmin = vmax.copy()
+    grid = BrickGrid(brick=8, vmin=vmin, vmax=vmax, shape=(24, 24, 48))
+    mode = build_mode("dvr", classifier=cls)
+    assert mode.occluded_share(grid, 2, 1.0, 8.0) == pytest.approx(5 / 6)  # all behind the first layer
+    vmin[...] = -1000.0
+    vmin[:, :, 1] = 100.0  # only layer 1 is surely opaque
+    assert mode.occluded_share(grid, 2, 1.0, 8.0) == pytest.approx(4 / 6)  # layers 2-5
+    assert mode.occluded_share(grid, 2, -1.0, 8.0) == pytest.approx(1 / 6)  # from behind: layer 0
+    # along the layer: only its own columns are stopped, after their first brick (2 of 3, in 3 of 18 columns)
+    assert mode.occluded_share(grid, 0, 1.0, 8.0) == pytest.approx(6 / 54)
+    assert mode.occluded_share(grid, 2, 1.0, 0.5) == 0.0  # half a millimetre does not stop a ray
+    vmax[:, :, 3:] = -1000.0  # air only: these bricks do not matter at all
+    assert mode.occluded_share(grid, 2, 1.0, 8.0) == pytest.approx(1 / 3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(0.0, 3.0, allow_nan=False, width=32), min_size=2, max_size=80),
+       st.lists(st.tuples(st.floats(-1100, 3100), st.floats(0, 2000)), min_size=1, max_size=30))
+def test_min_tau_between_is_the_least_extinction_of_the_entries_used(taus, ranges):
+    from voxel_voyage.core.render.api import make_classifier
+
+    n = len(taus)
+    cls = make_classifier(rgb=np.ones((n, 3), np.float32), alpha_per_mm=np.asarray(taus, np.float32),
+                          hu_min=-1024.0, hu_max=3071.0)
+    lo = np.array([r[0] for r in ranges])
+    hi = lo + np.array([r[1] for r in ranges])
+    got = cls.min_tau_between(lo, hi)
+    i0 = np.clip(np.floor(lo * cls.scale + cls.offset), 0, n - 1).astype(int)
+    i1 = np.maximum(np.clip(np.floor(hi * cls.scale + cls.offset), 0, n - 1).astype(int), i0)
+    want = np.array([cls.tau[a:b + 1].min() for a, b in zip(i0, i1)], np.float32)
+    np.testing.assert_array_equal(got, want)
+    # zero least extinction exactly where the range touches a transparent entry
+    assert np.all((got == 0) >= cls.zero_between(lo, hi))
+
+
+@needs_fork
+def test_stealing_ranges_hand_out_consecutive_runs_each_task_once():
+    """Workers of unequal speed: every task goes to exactly one range, each range is a run of
+    consecutive tasks taken in order, and the ranges sorted by their first task tile 0..n."""
+    import time
+
+    n_tasks = 120
+    with parallel.StealingRanges([(0, 60), (60, 120)], max_ranges=40) as ranges:
+
+        def worker(me, delay):
+            def f():
+                got = []
+                r = me
+                while r is not None:
+                    while True:
+                        t = ranges.take(r)
+                        if t is None:
+                            break
+                        got.append((r, t))
+                        time.sleep(delay)
+                    r = ranges.steal()
+                return got
+            return f
+
+        parts = parallel.run_forked([worker(0, 0.004), worker(1, 0.0005)])
+        starts = {r: ranges.start(r) for r in range(ranges.n_ranges)}
+    taken = sorted(t for part in parts for _, t in part)
+    assert taken == list(range(n_tasks))
+    by_range = {}
+    for part in parts:
+        for r, t in part:
+            by_range.setdefault(r, []).append(t)
+    assert len(by_range) > 2  # the fast worker stole from the slow one
+    for r, ts in by_range.items():
+        assert ts == list(range(ts[0], ts[0] + len(ts)))
+        assert ts[0] == starts[r]
+    runs = sorted(by_range.values(), key=lambda ts: ts[0])
+    assert [t for ts in runs for t in ts] == list(range(n_tasks))
+    with pytest.raises(ValueError, match="below the 2 initial ranges"):
+        parallel.StealingRanges([(0, 1), (1, 2)], max_ranges=1)
+    _assert_no_children_left()
+
+
 def test_a_work_queue_ends_instead_of_blocking_and_refuses_what_does_not_fit():
     with parallel.WorkQueue([]) as queue:
         assert queue.take() is None
@@ -315,6 +454,13 @@ def test_where_fork_fails_the_jobs_run_here(monkeypatch):
     b = render(vol, camera=cam, mode="mip", step_mm=0.5, processes=2)
     np.testing.assert_allclose(b.image, a.image, rtol=1e-6, atol=2e-6)
     assert b.stats["processes"] == 1  # what really ran
+    # depth runs too: the parent takes the other runs over by stealing them
+    cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
+    a = render(vol, camera=cam, mode="dvr", tf=cls, shading="post", step_mm=0.5, processes=1)
+    b = render(vol, camera=cam, mode="dvr", tf=cls, shading="post", step_mm=0.5, processes=2)
+    assert b.stats["depth_runs"] >= 2 and b.stats["processes"] == 1
+    assert b.stats["slabs"] == a.stats["slabs"]
+    np.testing.assert_allclose(b.image, a.image, rtol=1e-5, atol=1e-5)
 
 
 def _assert_no_children_left():

@@ -177,6 +177,30 @@ class Classifier:
         i1 = i1.astype(np.int64)
         return (self._nz_prefix[i1 + 1] - self._nz_prefix[i0]) == 0
 
+    def min_tau_between(self, lo_values, hi_values) -> np.ndarray:
+        """The smallest extinction per mm of the table entries used by values in ``[lo, hi]`` (vectorised).
+
+        A range-minimum query over a sparse table of the extinction column (built once per table).
+        """
+        levels = self._cache.get("tau_min_levels")
+        if levels is None:
+            levels = [np.asarray(self.tau, dtype=np.float32)]
+            while 2 * (1 << (len(levels) - 1)) <= levels[0].size:
+                prev, h = levels[-1], 1 << (len(levels) - 1)
+                levels.append(np.minimum(prev[:-h], prev[h:]))
+            self._cache["tau_min_levels"] = levels
+        i0 = np.clip(np.floor(np.asarray(lo_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
+        i1 = np.clip(np.floor(np.asarray(hi_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
+        i0 = i0.astype(np.int64)
+        i1 = np.maximum(i1.astype(np.int64), i0)
+        lev = np.floor(np.log2(i1 - i0 + 1)).astype(np.int64)
+        out = np.empty(i0.shape, np.float32)
+        for k in np.unique(lev):
+            m = lev == k
+            t = levels[int(k)]
+            out[m] = np.minimum(t[i0[m]], t[i1[m] - (1 << int(k)) + 1])
+        return out
+
     def nonzero_range(self) -> tuple[float, float] | None:
         """Smallest value interval holding every entry with opacity > 0 (None if all zero)."""
         nz = np.nonzero(self.alpha_per_mm > 0)[0]

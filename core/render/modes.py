@@ -27,6 +27,8 @@ Modes
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..errors import ValidationError
@@ -211,6 +213,27 @@ class Mode:
     def combine(self, st, other) -> None:
         """Merge ``other`` (the state of other slabs of the same rays) into ``st``; order-free modes only."""
         raise NotImplementedError(f"{type(self).__name__} composites in order: its partial states do not merge")
+
+    #: front-to-back compositing whose partial states of consecutive depth ranges of the same rays
+    #: merge with :meth:`merge_behind` (composite DVR; see ``shearwarp._run_depth_chunks``)
+    depth_ordered = False
+
+    def merge_behind(self, st, back) -> None:
+        """Composite ``back`` (the state of the depth range right behind ``st``'s) under ``st``, in place."""
+        raise NotImplementedError(f"{type(self).__name__} has no partial states by depth")
+
+    def occluded_share(self, grid, axis: int, sigma: float, brick_mm: float) -> float:
+        """Share of the bricks that matter lying behind what surely stops the rays, looking along index
+        ``axis`` (``sigma`` +1: increasing indices first), bricks ``brick_mm`` deep (0: nothing is)."""
+        return 0.0
+
+    def front_transmittance(self, fronts):
+        """Per ray, the light the partial states ``fronts`` (the depth ranges in front) let through, or None."""
+        return None
+
+    def alive_behind(self, st, front_trans):
+        """:meth:`alive` of the rays of ``st`` behind depth ranges that let ``front_trans`` through."""
+        return self.alive(st)
 
     def finish(self, st) -> dict:
         raise NotImplementedError
@@ -465,6 +488,50 @@ class Composite(Mode):
         if self.termination is None:
             return None
         return st["rgba"][..., 3] < np.float32(self.termination)
+
+    depth_ordered = True
+
+    def merge_behind(self, st, back):
+        acc = st["rgba"]
+        add = np.array(back["rgba"], dtype=np.float32, copy=True)
+        _scale_channels(add, np.subtract(np.float32(1.0), acc[..., 3]))
+        acc += add
+
+    def occluded_share(self, grid, axis, sigma, brick_mm):
+        """Each brick's least extinction (over the values in its range) gives a lower bound of the
+        optical depth in front of every brick of a column along ``axis``: bricks behind a bound
+        beyond ``-ln(1 - termination)`` are never reached by a ray that keeps going."""
+        if self.termination is None:
+            return 0.0
+        matter = np.moveaxis(~self.cls.zero_between(grid.vmin, grid.vmax), axis, -1)
+        n = int(np.count_nonzero(matter))
+        if n == 0:
+            return 0.0
+        depth = np.moveaxis(self.cls.min_tau_between(grid.vmin, grid.vmax), axis, -1).astype(np.float64)
+        depth *= float(brick_mm)
+        if sigma < 0:
+            depth = depth[..., ::-1]
+            matter = matter[..., ::-1]
+        before = np.cumsum(depth, axis=-1) - depth
+        stop = -math.log(max(1e-12, 1.0 - float(self.termination)))
+        return float(np.count_nonzero(matter & (before > stop))) / n
+
+    def front_transmittance(self, fronts):
+        """The front states only gain opacity: a stale read of one still being filled stops no ray too early."""
+        if self.termination is None or not fronts:
+            return None
+        trans = np.subtract(np.float32(1.0), fronts[0]["rgba"][..., 3])
+        for f in fronts[1:]:
+            trans *= np.float32(1.0) - f["rgba"][..., 3]
+        return trans
+
+    def alive_behind(self, st, front_trans):
+        """A ray stops once the opacity of all the ranges up to this one reaches the threshold."""
+        if self.termination is None or front_trans is None:
+            return self.alive(st)
+        trans = np.subtract(np.float32(1.0), st["rgba"][..., 3])
+        trans *= front_trans
+        return trans > np.float32(1.0 - self.termination)
 
     def brick_score(self, grid):
         return (~self.cls.zero_between(grid.vmin, grid.vmax)).astype(np.float32)

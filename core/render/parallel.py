@@ -26,7 +26,8 @@ import traceback
 
 import numpy as np
 
-__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkQueue", "WorkerError",
+__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkQueue", "StealingRanges",
+           "WorkerError",
            "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
@@ -125,6 +126,94 @@ class WorkQueue:
         if self._rfd is not None:
             os.close(self._rfd)
             self._rfd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class StealingRanges:
+    """Ranges of consecutive task numbers shared by a process and the children it forks next.
+
+    Range ``r`` hands out its tasks in order (:meth:`take`).  A worker whose range ran out takes the
+    back half of the largest range still open (:meth:`steal`): that becomes a new range of its own,
+    which starts where the rest of its victim's range now ends.  So the tasks stay in runs of
+    consecutive numbers (one partial state each, merged in order of :meth:`start`), and workers that
+    run at different speeds, or ranges whose cost was misjudged, even out.
+
+    The table lives in a shared mapping made before the fork; every change happens under a POSIX
+    record lock (``fcntl.lockf``) on an unlinked temporary file.  Such a lock belongs to one process
+    and goes with it, so a worker that dies holding it blocks no one.  Use as a context manager.
+    """
+
+    def __init__(self, bounds, *, max_ranges: int):
+        import fcntl
+        import tempfile
+
+        bounds = [(int(lo), int(hi)) for lo, hi in bounds]
+        if max_ranges < len(bounds):
+            raise ValueError(f"max_ranges {max_ranges} is below the {len(bounds)} initial ranges")
+        self._fcntl = fcntl
+        # rows: next task, end (exclusive), first task; row 0 of `_count` holds the ranges in use
+        self._tab = shared_empty((max_ranges, 3), np.int64)
+        self._count = shared_empty((1,), np.int64)
+        for r, (lo, hi) in enumerate(bounds):
+            self._tab[r] = (lo, hi, lo)
+        self._count[0] = len(bounds)
+        self._file = tempfile.TemporaryFile()
+
+    def _lock(self):
+        self._fcntl.lockf(self._file.fileno(), self._fcntl.LOCK_EX)
+
+    def _unlock(self):
+        self._fcntl.lockf(self._file.fileno(), self._fcntl.LOCK_UN)
+
+    @property
+    def n_ranges(self) -> int:
+        return int(self._count[0])
+
+    def start(self, r: int) -> int:
+        """The first task of range ``r`` (ranges merge in this order)."""
+        return int(self._tab[r, 2])
+
+    def take(self, r: int):
+        """The next task of range ``r``, or None when it has none left."""
+        self._lock()
+        try:
+            t, end = int(self._tab[r, 0]), int(self._tab[r, 1])
+            if t >= end:
+                return None
+            self._tab[r, 0] = t + 1
+            return t
+        finally:
+            self._unlock()
+
+    def steal(self):
+        """A new range made of the back half of the largest open range (at least 2 tasks left), or None."""
+        self._lock()
+        try:
+            n = int(self._count[0])
+            if n >= self._tab.shape[0]:
+                return None
+            left = self._tab[:n, 1] - self._tab[:n, 0]
+            v = int(np.argmax(left))
+            if left[v] < 2:
+                return None
+            mid = int(self._tab[v, 0] + (left[v] + 1) // 2)
+            self._tab[n] = (mid, self._tab[v, 1], mid)
+            self._tab[v, 1] = mid
+            self._count[0] = n + 1
+            return n
+        finally:
+            self._unlock()
+
+    def close(self):
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     def __enter__(self):
         return self

@@ -431,6 +431,7 @@ class ShearWarpPlan:
 
         b = copy.copy(self)
         b.__dict__.pop("_valid_rects", None)  # they depend on the rows
+        b.__dict__.pop("_memo", None)
         r0, r1 = a_lo - h_lo, a_hi + h_hi
         b.U0 = self.U0 + r0 * self.hu
         b.NA = r1 - r0
@@ -452,6 +453,13 @@ class ShearWarpPlan:
         else:
             b.m_lo = b.m_hi = 0
         return b
+
+    def memo(self, key, make):
+        """``make()``, computed once per plan and key (a forked worker finds what its parent computed)."""
+        memo = self.__dict__.setdefault("_memo", {})
+        if key not in memo:
+            memo[key] = make()
+        return memo[key]
 
     def valid_rects(self, m0: int, m1: int) -> list:
         """:meth:`valid_rect` of planes m0..m1 - 1 in one vectorised pass (also remembered for it)."""
@@ -1393,7 +1401,9 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         releases the GIL inside its array loops)
     processes : render with this many forked processes instead (see :mod:`.parallel`; overrides
         ``threads``; None: :func:`.parallel.choose_processes` decides): they take slabs from a shared
-        queue in order-free modes (:func:`_run_depth_split`), one row band each otherwise
+        queue in order-free modes (:func:`_run_depth_split`), runs of consecutive slabs in shaded
+        compositing where that pays (:func:`_depth_runs_pay`, :func:`_run_depth_chunks`), one row
+        band each otherwise
     """
     t_start = time.perf_counter()
     nearest = interpolation == "nearest"
@@ -1417,6 +1427,10 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         processes = parallel.choose_processes(processes, int(np.maximum(plan.me - plan.mf, 0).sum()))
         if processes > 1 and getattr(mode, "order_free", False) and plan.m_hi > plan.m_lo:
             _run_depth_split(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
+            stats["threads"] = 1
+        elif (processes > 1 and mode.depth_ordered and not beta and plan.m_hi > plan.m_lo
+              and _depth_runs_pay(plan, mode, bricks)):
+            _run_depth_chunks(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
             stats["threads"] = 1
         else:
             bands = _bands(plan, processes if processes > 1 else threads * band_split)
@@ -1575,6 +1589,134 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
 
 
+def _depth_chunks(plan, mode, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> list:
+    """Runs of consecutive slabs (front to back) with about equal work each, at most ``n_chunks``.
+
+    A slab's work is estimated as its samples times the share of its brick layers that the mode
+    does not skip (no pass over the rays beyond the per-slab tile counts; termination is unknown
+    here, and the shared queue evens out what the estimate misses).
+    """
+    n = int(starts.size)
+    bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
+    samples = _slab_counts(plan, bounds).reshape(n, -1).sum(axis=1).astype(np.float64)
+    if S_uvp is not None:
+        n_bp = S_uvp.shape[2]
+        lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
+        share = np.empty(n)
+        for si in range(n):
+            P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
+            b0, b1 = np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int)
+            share[si] = float(np.mean(S_uvp[:, :, min(b0, b1):max(b0, b1) + 1] > 0.5))
+        samples *= share
+    n_chunks = max(1, min(int(n_chunks), n))
+    total = float(samples.sum())
+    if total <= 0 or n_chunks == 1:
+        return [list(range(n))]
+    cum = np.cumsum(samples)
+    cuts = [0]
+    for k in range(1, n_chunks):
+        c = int(np.searchsorted(cum, total * k / n_chunks, side="left")) + 1
+        if cuts[-1] < c < n:
+            cuts.append(c)
+    cuts.append(n)
+    return [list(range(cuts[i], cuts[i + 1])) for i in range(len(cuts) - 1)]
+
+
+#: depth runs instead of row bands while at most this share of the bricks that matter lies behind
+#: an opacity lower bound that stops the rays (the runs behind cannot know where the rays in front
+#: stop: with CT-Colon-Wall, 0.7-0.9 of them, they measured 1.13-1.25x the time of row bands;
+#: with CT-Bone, 0.00-0.12, 0.87-0.97x shaded)
+DEPTH_RUNS_MAX_OCCLUDED = 0.3
+
+
+def _depth_runs_pay(plan, mode, bricks) -> bool:
+    """Depth runs or row bands for a depth-ordered mode.
+
+    Row bands repeat the per-plane work and resample a halo tile of rows on each inner side, which
+    costs most where gradients are taken (shading, gradient modulation, contours): there depth runs
+    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples
+    and depth runs measured 0.94-1.16x: row bands stay.  And depth runs lose where the rays stop
+    early (see :data:`DEPTH_RUNS_MAX_OCCLUDED`).
+    """
+    if not mode.needs_gradient:
+        return False
+    if bricks is None:
+        return mode.termination is None
+    axis = plan.perm[2]
+    share = mode.occluded_share(bricks, axis, plan.sigma, bricks.brick * float(np.linalg.norm(plan.A[:, axis])))
+    return share <= DEPTH_RUNS_MAX_OCCLUDED
+
+
+def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes: int):
+    """Depth-ordered modes (composite DVR): forked workers composite runs of consecutive slabs.
+
+    The slabs are cut front to back into one run per worker, of about equal estimated work; a
+    worker whose run is done takes the back half of the largest run left
+    (:class:`.parallel.StealingRanges`), so misjudged work and unequal cores even out.  Each run
+    composites into its own shared partial state, and the states are merged front to back at the
+    end (``mode.merge_behind``: the *over* operator of premultiplied RGBA, which is associative).
+    A run's rays stop by the opacity of the runs in front as well, read from their shared states
+    when the run starts (they only gain opacity, so a stale read costs samples, never stops a ray
+    too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
+    Compared with one process a ray may take samples behind the point where one process stops it,
+    so the images differ by less than the early-termination bound ``1 - termination``.
+    """
+    bricks = kw.get("bricks")
+    brick = bricks.brick if bricks is not None else 8
+    ms, starts, ends = _slab_ranges(plan, mode, brick)
+    S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
+    runs = _depth_chunks(plan, mode, S_uvp, ms, starts, ends, brick, processes)
+    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
+    n_slabs = int(starts.size)
+    max_runs = len(runs) + processes * max(1, int(math.ceil(math.log2(n_slabs + 1))))
+    # fresh shared mappings read as zeros (and take no memory until written): copy the initial state
+    # only where it is not all zeros
+    nonzero = [k for k, v in st.items() if np.any(v)]
+    states = []
+    for _ in range(max_runs):
+        r_st = {k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()}
+        for k in nonzero:
+            r_st[k][...] = st[k]
+        states.append(r_st)
+    dead = [parallel.shared_empty((plan.NA, plan.NB), np.bool_) for _ in range(processes)]
+    for d in dead:
+        d[...] = False
+    with parallel.StealingRanges([(r[0], r[-1] + 1) for r in runs], max_ranges=max_runs) as ranges:
+
+        def slabs_of(r):
+            while True:
+                si = ranges.take(r)
+                if si is None:
+                    return
+                yield si
+
+        def work(n):
+            r = n if n < len(runs) else ranges.steal()
+            while r is not None:
+                start = ranges.start(r)
+                fronts = [states[q] for q in range(ranges.n_ranges) if q != r and ranges.start(q) < start]
+                yield states[r], slabs_of(r), fronts
+                r = ranges.steal()
+
+        def job(n):
+            sub_stats = {k: 0 for k in _BAND_STATS}
+            _run_slabs(plan, volume, mode, st, sub_stats, progress=progress if n == 0 else None, chunks=work(n),
+                       count_brute_force=False, dead_rays=dead[n], **kw)
+            return sub_stats
+
+        info = {}
+        results = parallel.run_forked([(lambda n=n: job(n)) for n in range(processes)], info=info)
+        order = sorted(range(ranges.n_ranges), key=ranges.start)
+    stats["processes"] = 1 + info["forked"]
+    stats["depth_runs"] = len(order)
+    for k, v in st.items():
+        v[...] = states[order[0]][k]
+    for r in order[1:]:
+        mode.merge_behind(st, states[r])
+    _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
+    stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
+
+
 def _bands(plan, threads: int):
     """Row bands of the intermediate image with about equal numbers of samples each."""
     threads = max(1, int(threads))
@@ -1612,9 +1754,20 @@ def _slab_ranges(plan, mode, brick: int):
 
 
 def _brick_scores_uvp(plan, mode, bricks, skipping):
-    """The mode's brick scores in (u, v, p) order, or None where nothing is skipped."""
-    score = mode.brick_score(bricks) if (skipping and bricks is not None) else None
-    return None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+    """The mode's brick scores in (u, v, p) order, or None where nothing is skipped (once per plan)."""
+
+    def make():
+        score = mode.brick_score(bricks) if (skipping and bricks is not None) else None
+        return None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
+
+    return plan.memo(("brick_scores_uvp", id(mode), id(bricks), bool(skipping)), make)
+
+
+def _slab_counts(plan, bounds) -> np.ndarray:
+    """:func:`_slab_tile_counts` of the plan's rays for slab boundaries ``bounds`` (once per plan)."""
+    bounds = np.asarray(bounds, np.int64)
+    return plan.memo(("slab_counts", bounds.tobytes()),
+                     lambda: _slab_tile_counts(plan.mf, plan.me, bounds, plan.tile))
 
 
 def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
@@ -1642,10 +1795,17 @@ def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
 
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
                focus_labels, dense_fraction, progress, slab_ids=None, count_brute_force: bool = True,
-               peer_states=()):
+               peer_states=(), chunks=None, dead_rays=None):
     """Composite the slabs of ``plan`` into ``st`` front to back (``slab_ids``: only these, in this order;
     ``peer_states``: the states other workers fill with other slabs of the same rays; order-free modes
-    only, see :func:`_run_depth_split`)."""
+    only, see :func:`_run_depth_split`).
+
+    ``chunks``: instead of ``st`` and ``slab_ids``, an iterable of ``(state, slab ids, front states)``:
+    each run of consecutive slabs goes into its own state, and its rays stop by the opacity of the
+    front states too (depth-ordered modes, see :func:`_run_depth_chunks`).  ``dead_rays``: a bool
+    image that collects the rays found terminated with samples left, instead of counting them
+    (chunks of the same rays would count a ray more than once).
+    """
     vox = volume.voxels
     nearest = interpolation == "nearest"
     NA, NB, T = plan.NA, plan.NB, plan.tile
@@ -1666,7 +1826,6 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     tile_any = t_me_max > 0
     tile_pix = (np.arange(NA * NB, dtype=np.int64).reshape(NTa, T, NTb, T).transpose(0, 2, 1, 3)
                 .reshape(NTa * NTb, T * T))
-    st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
     B = bricks.brick if bricks is not None else 8
     S_uvp = _brick_scores_uvp(plan, mode, bricks, skipping)
     focus_uvp = None
@@ -1680,7 +1839,6 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     lo, hi = plan.lo_uvp, plan.hi_uvp
     needs_grad = mode.needs_gradient
     needs_prev = mode.needs_prev
-    counted_dead = np.zeros((NTa, NTb), bool)
     a_tile0 = np.arange(NTa) * T
     b_tile0 = np.arange(NTb) * T
     lab_vox = labels
@@ -1695,108 +1853,119 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     smin = min(sc0[1], sc0[3], sc1[1], sc1[3])
     grad_margin = max(1, int(round(1.0 / smin))) if smin < 1 else 1
     bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
-    cnt_slabs = _slab_tile_counts(mf, me, bounds, T)
-    if slab_ids is None:
-        slab_ids = _slab_order(plan, mode, S_uvp, ms, starts, ends, B)
-    for si in slab_ids:
-        if not 0 <= si < n_slabs:
-            raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
-        m0 = int(ms[starts[si]])
-        m1 = int(ms[ends[si] - 1]) + 1
-        stats["slabs"] += 1
-        # ---- which tiles take part
-        in_slab = tile_any & (t_me_max > m0) & (t_mf_min < m1)
-        if not np.any(in_slab):
-            stats["slabs_skipped"] += 1
-            continue
-        cnt_tile = cnt_slabs[si]
-        alive = mode.alive(st)
-        if alive is not None:
-            t_alive = _tile_reduce(alive, T, np.any)
-        else:
-            t_alive = np.ones((NTa, NTb), bool)
-        dead = in_slab & ~t_alive
-        newly = dead & ~counted_dead
-        if np.any(newly):
-            rem = np.maximum(me - np.maximum(mf, m0), 0) > 0
-            stats["rays_terminated_early"] += int(_tile_reduce(rem & ~alive, T, np.sum)[newly].sum())
-            counted_dead |= newly
-        active = in_slab & t_alive
-        # brick ranges of every tile row/column over this slab's planes
-        Pa = float(plan.P_of(m0 - 1 if needs_prev else m0))
-        Pb = float(plan.P_of(m1 - 1))
-        maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
-        u_lo = np.min([mp[0] + mp[1] * a_tile0 for mp in maps], axis=0)
-        u_hi = np.max([mp[0] + mp[1] * (a_tile0 + T - 1) for mp in maps], axis=0)
-        v_lo = np.min([mp[2] + mp[3] * b_tile0 for mp in maps], axis=0)
-        v_hi = np.max([mp[2] + mp[3] * (b_tile0 + T - 1) for mp in maps], axis=0)
-        bu_lo = np.clip(np.floor(np.clip(u_lo, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
-        bu_hi = np.clip(np.floor(np.clip(u_hi, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
-        bv_lo = np.clip(np.floor(np.clip(v_lo, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
-        bv_hi = np.clip(np.floor(np.clip(v_hi, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
-        bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
-        bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
-        if S_uvp is not None and np.any(active):
-            S2 = S_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
-            tmax = _range_max(S2, bu_lo, bu_hi, bv_lo, bv_hi)
-            meas = mode.skip_measure(st)
-            if meas is not None and peer_states:
-                # other workers' partial states of the same rays bound the final value too (MIP: their
-                # maxima are maxima of samples of these rays); they only grow, so a stale read is safe
-                meas = meas.copy()
-                for peer in peer_states:
-                    np.maximum(meas, mode.skip_measure(peer), out=meas)
-            if meas is None:
-                needs = tmax > 0.5
+    cnt_slabs = _slab_counts(plan, bounds)
+    if chunks is None:
+        if slab_ids is None:
+            slab_ids = _slab_order(plan, mode, S_uvp, ms, starts, ends, B)
+        chunks = [(st, slab_ids, ())]
+    for st, slab_ids, fronts in chunks:
+        st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
+        counted_dead = np.zeros((NTa, NTb), bool)
+        for si in slab_ids:
+            if not 0 <= si < n_slabs:
+                raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
+            m0 = int(ms[starts[si]])
+            m1 = int(ms[ends[si] - 1]) + 1
+            stats["slabs"] += 1
+            # ---- which tiles take part
+            in_slab = tile_any & (t_me_max > m0) & (t_mf_min < m1)
+            if not np.any(in_slab):
+                stats["slabs_skipped"] += 1
+                continue
+            cnt_tile = cnt_slabs[si]
+            # the runs in front are read again for every slab: they may still be being filled
+            front_trans = mode.front_transmittance(fronts) if fronts else None
+            alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
+            if alive is not None:
+                t_alive = _tile_reduce(alive, T, np.any)
             else:
-                # only rays that sample this slab can gain from its bricks (rays that miss the box, or
-                # have not reached it yet, keep a -inf maximum and must not hold their tile back)
-                in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
-                needs = tmax > _tile_reduce(np.where(in_pix, meas, np.float32(np.inf)), T, np.min)
-            if alive is not None and meas is None:
-                # tiles mixing terminated rays with rays that only see empty bricks: look per ray
-                mixed = active & needs & ~_tile_reduce(alive, T, np.all)
-                if np.any(mixed):
+                t_alive = np.ones((NTa, NTb), bool)
+            dead = in_slab & ~t_alive
+            newly = dead & ~counted_dead
+            if np.any(newly):
+                rem = np.maximum(me - np.maximum(mf, m0), 0) > 0
+                if dead_rays is None:
+                    stats["rays_terminated_early"] += int(_tile_reduce(rem & ~alive, T, np.sum)[newly].sum())
+                else:
+                    newly_pix = np.repeat(np.repeat(newly, T, axis=0), T, axis=1)
+                    dead_rays |= rem & ~alive & newly_pix
+                counted_dead |= newly
+            active = in_slab & t_alive
+            # brick ranges of every tile row/column over this slab's planes
+            Pa = float(plan.P_of(m0 - 1 if needs_prev else m0))
+            Pb = float(plan.P_of(m1 - 1))
+            maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
+            u_lo = np.min([mp[0] + mp[1] * a_tile0 for mp in maps], axis=0)
+            u_hi = np.max([mp[0] + mp[1] * (a_tile0 + T - 1) for mp in maps], axis=0)
+            v_lo = np.min([mp[2] + mp[3] * b_tile0 for mp in maps], axis=0)
+            v_hi = np.max([mp[2] + mp[3] * (b_tile0 + T - 1) for mp in maps], axis=0)
+            bu_lo = np.clip(np.floor(np.clip(u_lo, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
+            bu_hi = np.clip(np.floor(np.clip(u_hi, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
+            bv_lo = np.clip(np.floor(np.clip(v_lo, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
+            bv_hi = np.clip(np.floor(np.clip(v_hi, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
+            bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+            bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+            if S_uvp is not None and np.any(active):
+                S2 = S_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
+                tmax = _range_max(S2, bu_lo, bu_hi, bv_lo, bv_hi)
+                meas = mode.skip_measure(st)
+                if meas is not None and peer_states:
+                    # other workers' partial states of the same rays bound the final value too (MIP: their
+                    # maxima are maxima of samples of these rays); they only grow, so a stale read is safe
+                    meas = meas.copy()
+                    for peer in peer_states:
+                        np.maximum(meas, mode.skip_measure(peer), out=meas)
+                if meas is None:
+                    needs = tmax > 0.5
+                else:
+                    # only rays that sample this slab can gain from its bricks (rays that miss the box, or
+                    # have not reached it yet, keep a -inf maximum and must not hold their tile back)
                     in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
-                    needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive & in_pix, tile_pix, Pa, Pb, B,
-                                                            nbu, nbv)
-            empty = active & ~needs
-            active &= needs
-            if hasattr(mode, "interrupt") and np.any(empty):
-                mode.interrupt(st_flat, tile_pix[np.flatnonzero(empty.reshape(-1))].reshape(-1))
-        else:
-            empty = np.zeros_like(active)
-        if not np.any(active):
-            stats["samples_skipped"] += int(cnt_tile[empty].sum())
-            stats["samples_terminated"] += int(cnt_tile[dead].sum())
-            stats["slabs_skipped"] += 1
-            continue
-        # step levels (beta-acceleration, importance)
-        level = np.zeros((NTa, NTb), np.int64)
-        if beta and mode.rgba:
-            amin = _tile_reduce(st["rgba"][..., 3], T, np.min)
-            lev = np.floor(np.log2(1.0 / np.maximum(1.0 - amin, 1e-6))).astype(np.int64)
-            level = np.maximum(level, np.clip(lev, 0, int(math.log2(beta))))
-        if focus_uvp is not None:
-            F2 = focus_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
-            tf_ = _range_max(F2, bu_lo, bu_hi, bv_lo, bv_hi) > 0.5
-            focus_seen |= tf_ & active
-            level = np.where(tf_, level, np.maximum(level, int(importance.context_level)))
-        interior = (t_mf_max <= m0) & (t_me_min >= m1)
-        rects_m = plan.valid_rects(m0 - 1, m1)[1:]  # the plane in front too: previous-sample modes ask for it
-        rects_m = [r for r in rects_m if r[1] > r[0]]
-        if not rects_m:
-            continue
-        done = np.zeros((NTa, NTb), bool)
-        for (ta0, ta1, tb0, tb1) in _cover_boxes(active, REGION_OVERHEAD_TILES):
-            act_r = np.zeros_like(active)
-            act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
-            _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
-                            tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done)
-        stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
-        stats["samples_terminated"] += int(cnt_tile[dead & ~done].sum())
-        if progress:
-            progress((si + 1) / n_slabs, "compositing slabs")
+                    needs = tmax > _tile_reduce(np.where(in_pix, meas, np.float32(np.inf)), T, np.min)
+                if alive is not None and meas is None:
+                    # tiles mixing terminated rays with rays that only see empty bricks: look per ray
+                    mixed = active & needs & ~_tile_reduce(alive, T, np.all)
+                    if np.any(mixed):
+                        in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
+                        needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive & in_pix, tile_pix, Pa, Pb, B,
+                                                                nbu, nbv)
+                empty = active & ~needs
+                active &= needs
+                if hasattr(mode, "interrupt") and np.any(empty):
+                    mode.interrupt(st_flat, tile_pix[np.flatnonzero(empty.reshape(-1))].reshape(-1))
+            else:
+                empty = np.zeros_like(active)
+            if not np.any(active):
+                stats["samples_skipped"] += int(cnt_tile[empty].sum())
+                stats["samples_terminated"] += int(cnt_tile[dead].sum())
+                stats["slabs_skipped"] += 1
+                continue
+            # step levels (beta-acceleration, importance)
+            level = np.zeros((NTa, NTb), np.int64)
+            if beta and mode.rgba:
+                amin = _tile_reduce(st["rgba"][..., 3], T, np.min)
+                lev = np.floor(np.log2(1.0 / np.maximum(1.0 - amin, 1e-6))).astype(np.int64)
+                level = np.maximum(level, np.clip(lev, 0, int(math.log2(beta))))
+            if focus_uvp is not None:
+                F2 = focus_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
+                tf_ = _range_max(F2, bu_lo, bu_hi, bv_lo, bv_hi) > 0.5
+                focus_seen |= tf_ & active
+                level = np.where(tf_, level, np.maximum(level, int(importance.context_level)))
+            interior = (t_mf_max <= m0) & (t_me_min >= m1)
+            rects_m = plan.valid_rects(m0 - 1, m1)[1:]  # the plane in front too: previous-sample modes ask for it
+            rects_m = [r for r in rects_m if r[1] > r[0]]
+            if not rects_m:
+                continue
+            done = np.zeros((NTa, NTb), bool)
+            for (ta0, ta1, tb0, tb1) in _cover_boxes(active, REGION_OVERHEAD_TILES):
+                act_r = np.zeros_like(active)
+                act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
+                _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
+                                tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done)
+            stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
+            stats["samples_terminated"] += int(cnt_tile[dead & ~done].sum())
+            if progress:
+                progress((si + 1) / n_slabs, "compositing slabs")
     if focus_uvp is not None:
         fm = np.repeat(np.repeat(focus_seen, T, axis=0), T, axis=1)
         stats["focus_mask_int"] = fm
