@@ -79,7 +79,18 @@ def shared_empty(shape, dtype=np.float32) -> np.ndarray:
     return np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64))).reshape(shape)
 
 
-class WorkQueue:
+class _ClosedOnExit:
+    """Context manager that calls ``close()`` on leaving the block."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+class WorkQueue(_ClosedOnExit):
     """Task numbers shared by a process and the children it forks next: each task goes to whoever asks first.
 
     The numbers are written into a pipe before the fork and its write end is closed, so every
@@ -127,15 +138,8 @@ class WorkQueue:
             os.close(self._rfd)
             self._rfd = None
 
-    def __enter__(self):
-        return self
 
-    def __exit__(self, *exc):
-        self.close()
-        return False
-
-
-class StealingRanges:
+class StealingRanges(_ClosedOnExit):
     """Ranges of consecutive task numbers shared by a process and the children it forks next.
 
     Range ``r`` hands out its tasks in order (:meth:`take`).  A worker whose range ran out takes the
@@ -214,13 +218,6 @@ class StealingRanges:
         if self._file is not None:
             self._file.close()
             self._file = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
 
 
 def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked child (coverage does not follow)
