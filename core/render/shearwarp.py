@@ -1589,25 +1589,18 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
 
 
-def _depth_chunks(plan, mode, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> list:
+def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> list:
     """Runs of consecutive slabs (front to back) with about equal work each, at most ``n_chunks``.
 
     A slab's work is estimated as its samples times the share of its brick layers that the mode
     does not skip (no pass over the rays beyond the per-slab tile counts; termination is unknown
-    here, and the shared queue evens out what the estimate misses).
+    here, and work stealing evens out what the estimate misses).
     """
     n = int(starts.size)
     bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
     samples = _slab_counts(plan, bounds).reshape(n, -1).sum(axis=1).astype(np.float64)
     if S_uvp is not None:
-        n_bp = S_uvp.shape[2]
-        lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
-        share = np.empty(n)
-        for si in range(n):
-            P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
-            b0, b1 = np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int)
-            share[si] = float(np.mean(S_uvp[:, :, min(b0, b1):max(b0, b1) + 1] > 0.5))
-        samples *= share
+        samples *= [float(np.mean(layers > 0.5)) for layers in _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick)]
     n_chunks = max(1, min(int(n_chunks), n))
     total = float(samples.sum())
     if total <= 0 or n_chunks == 1:
@@ -1656,7 +1649,7 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     composites into its own shared partial state, and the states are merged front to back at the
     end (``mode.merge_behind``: the *over* operator of premultiplied RGBA, which is associative).
     A run's rays stop by the opacity of the runs in front as well, read from their shared states
-    when the run starts (they only gain opacity, so a stale read costs samples, never stops a ray
+    before each slab (they only gain opacity, so a stale read costs samples, never stops a ray
     too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
     Compared with one process a ray may take samples behind the point where one process stops it,
     so the images differ by less than the early-termination bound ``1 - termination``.
@@ -1665,7 +1658,7 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     brick = bricks.brick if bricks is not None else 8
     ms, starts, ends = _slab_ranges(plan, mode, brick)
     S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
-    runs = _depth_chunks(plan, mode, S_uvp, ms, starts, ends, brick, processes)
+    runs = _depth_chunks(plan, S_uvp, ms, starts, ends, brick, processes)
     stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
     n_slabs = int(starts.size)
     max_runs = len(runs) + processes * max(1, int(math.ceil(math.log2(n_slabs + 1))))
@@ -1782,15 +1775,18 @@ def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
     # modes that skip by a running value override skip_measure (X-ray's skipping does not depend on it)
     if S_uvp is None or not getattr(mode, "order_free", False) or type(mode).skip_measure is Mode.skip_measure:
         return list(range(n))
+    score = np.array([float(np.mean(layers)) for layers in _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick)])
+    return [int(i) for i in np.argsort(-score, kind="stable")]
+
+
+def _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick: int):
+    """Per slab, the brick scores of the brick layers (along p) that its planes lie in."""
     n_bp = S_uvp.shape[2]
     lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
-    score = np.empty(n)
-    for si in range(n):
+    for si in range(int(starts.size)):
         P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
-        b0, b1 = (np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int))
-        layers = S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
-        score[si] = float(np.mean(layers))
-    return [int(i) for i in np.argsort(-score, kind="stable")]
+        b0, b1 = np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int)
+        yield S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
 
 
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
