@@ -199,6 +199,31 @@ def test_shaded_composite_splits_the_depth_between_processes(colon):
 
 
 @needs_fork
+@pytest.mark.parametrize("variant", ["contour", "gradient_modulation", "preintegrated", "perspective", "importance"])
+def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon, variant):
+    vol, truth = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
+    cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
+    kw = dict(mode="dvr", tf=cls, shading="post", step_mm=1.0, early_termination=None)
+    if variant == "contour":
+        kw.update(mode="contour", shading=None)
+    elif variant == "gradient_modulation":
+        kw.update(shading=None, gradient_modulation=True)
+    elif variant == "preintegrated":
+        kw.update(tf="CT-Bone", preintegrated=True)
+    elif variant == "perspective":
+        cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64, perspective=True, fov_deg=30)
+    else:
+        kw.update(importance=Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4))
+    one = render(vol, camera=cam, processes=1, **kw)
+    two = render(vol, camera=cam, processes=2, **kw)
+    assert two.stats["depth_runs"] >= 2
+    np.testing.assert_allclose(two.image, one.image, rtol=1e-5, atol=1e-5)
+    for key in one.extras:
+        np.testing.assert_allclose(two.extras[key], one.extras[key], rtol=1e-5, atol=1e-5)
+
+
+@needs_fork
 def test_depth_runs_are_taken_only_where_they_pay(colon):
     """Row bands stay for unshaded DVR, with beta-acceleration, and where an opacity lower bound says
     most bricks lie behind what stops the rays (the runs behind could not know it)."""

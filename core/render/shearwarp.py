@@ -1652,7 +1652,8 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     before each slab (they only gain opacity, so a stale read costs samples, never stops a ray
     too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
     Compared with one process a ray may take samples behind the point where one process stops it,
-    so the images differ by less than the early-termination bound ``1 - termination``.
+    so the images differ by less than the early-termination bound ``1 - termination`` (and the
+    importance focus mask, which marks the rays that sampled the focus, may hold such rays too).
     """
     bricks = kw.get("bricks")
     brick = bricks.brick if bricks is not None else 8
