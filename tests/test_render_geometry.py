@@ -156,3 +156,21 @@ def test_path_length_helper_is_exact_for_axis_aligned_rays():
     cam = ortho_camera(vol, toward=(0, 1, 0), width_mm=14, size=(10, 10))
     lengths = path_lengths_mm(vol, cam)
     assert lengths.max() == pytest.approx(14.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(3, 12), st.integers(3, 12), st.integers(0, 2**31 - 1))
+def test_the_final_warp_of_rgba_equals_four_scalar_warps(na, nb, seed):
+    """The 16-byte-row lookup of RGBA images gives what four scalar lookups give, fill outside included."""
+    from voxel_voyage.core.render.shearwarp import _Warp
+
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-2.5, na + 1.5, size=(5, 7))  # some positions outside the grid
+    b = rng.uniform(-2.5, nb + 1.5, size=(5, 7))
+    warp = _Warp(na, nb, a, b)
+    img = rng.random((na, nb, 4)).astype(np.float32)
+    got = warp(img, np.float32(0.25))
+    want = np.stack([warp(np.ascontiguousarray(img[..., c]), np.float32(0.25)) for c in range(4)], axis=-1)
+    np.testing.assert_array_equal(got, want)
+    inside = (a >= -1) & (a <= na) & (b >= -1) & (b <= nb)
+    assert np.all(got[~inside] == np.float32(0.25))
