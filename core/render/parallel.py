@@ -257,6 +257,28 @@ def _collect(pid: int, rfd: int, *, kill: bool):
     raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
 
 
+def _find_malloc_trim():
+    """glibc's ``malloc_trim`` (None elsewhere, e.g. musl or macOS)."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        fn = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_size_t]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_MALLOC_TRIM = _find_malloc_trim()
+#: hand the free heap pages back to the kernel before forking (see :func:`run_forked`)
+TRIM_BEFORE_FORK = True
+
+
 def run_forked(jobs, *, info: dict | None = None):
     """Run zero-argument callables at once: the first here, each other one in a forked child.
 
@@ -277,6 +299,13 @@ def run_forked(jobs, *, info: dict | None = None):
     # buffered output would otherwise be written twice (by the parent and by nobody: children use _exit)
     sys.stdout.flush()
     sys.stderr.flush()
+    if len(jobs) > 1 and TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
+        # The heap keeps the pages of freed arrays (earlier renders' blocks and planes).  After the
+        # fork both processes share them copy-on-write, and every page either one writes again is
+        # copied first.  Released now, they come back as fresh pages where they are touched.
+        # Oblique phantom MIP, interleaved: page faults per render 14.9 k -> 9.9 k here and
+        # 13.5 k -> 8.2 k in the child, system time 43 -> 34 and 37 -> 26 ms, wall 0.96x.
+        _MALLOC_TRIM(0)
     children = []  # (index, pid, read end) of each forked job
     local = []  # jobs that could not be forked (no memory or process slots): run here afterwards
     try:
