@@ -2017,35 +2017,30 @@ def _slab_tile_counts(mf, me, bounds, t: int) -> np.ndarray:
     ``max(0, min(me, bounds[s+1]) - max(mf, bounds[s]))`` (rays sample planes ``mf <= m < me``).
 
     One pass over the rays for all slabs: per ray, ``clip(b, mf, me)`` is ``mf`` below its first
-    plane, ``b`` inside and ``me`` beyond, so its tile sums are cumulative sums of three
-    per-boundary histograms.
+    plane, ``b`` inside and ``me`` beyond.  So its tile sums at the boundaries are cumulative sums
+    of per-boundary steps: a constant part (``+mf`` from the start, ``-mf`` where the ray starts,
+    ``+me`` where it ends: one weighted histogram) and a part in ``b`` (``+1`` where it starts,
+    ``-1`` where it ends: two counts).
     """
     na, nb = mf.shape
     nta, ntb = na // t, nb // t
     bounds = np.asarray(bounds, np.int64)
     nbd = bounds.size
     ok = me > mf
-    f = np.where(ok, mf, 0).astype(np.int64)
-    e = np.where(ok, me, 0).astype(np.int64)
-    tile = (np.arange(na)[:, None] // t) * ntb + (np.arange(nb)[None, :] // t)
-    # boundaries below the first plane (clip = mf) and up to the last (beyond: clip = me), by table lookup
-    lo = int(min(f.min(), e.min(), bounds[0]))
-    grid = np.arange(lo, int(max(f.max(), e.max(), bounds[-1])) + 1)
-    kf = np.searchsorted(bounds, grid, side="left").take(f - lo)
-    ke = np.searchsorted(bounds, grid, side="right").take(e - lo)
+    f = np.where(ok, mf, 0).astype(np.int64).reshape(-1)
+    e = np.where(ok, me, 0).astype(np.int64).reshape(-1)
     width = nbd + 1
     n_t = nta * ntb
-    base = (tile * width).reshape(-1)
-
-    def hist(k, w=None):
-        return np.bincount(base + k.reshape(-1), weights=None if w is None else w.reshape(-1).astype(np.float64),
-                           minlength=n_t * width).reshape(n_t, width)
-
-    below = hist(np.zeros_like(kf), f) - hist(kf, f)  # + mf at 0, - mf at kf
-    beyond = hist(ke, e)
-    inside = hist(kf) - hist(ke)
-    G = (np.cumsum(below, axis=1)[:, :nbd] + np.cumsum(beyond, axis=1)[:, :nbd]
-         + np.cumsum(inside, axis=1)[:, :nbd] * bounds[None, :])
+    base = ((np.arange(na, dtype=np.int64)[:, None] // t) * (ntb * width)
+            + (np.arange(nb, dtype=np.int64)[None, :] // t) * width).reshape(-1)
+    at_f = base + np.searchsorted(bounds, f, side="left")
+    at_e = base + np.searchsorted(bounds, e, side="right")
+    size = n_t * width
+    const = np.bincount(np.concatenate([at_f, at_e]), weights=np.concatenate([-f, e]).astype(np.float64),
+                        minlength=size).reshape(n_t, width)
+    const[:, 0] += f.reshape(nta, t, ntb, t).sum(axis=(1, 3)).reshape(-1)
+    inside = (np.bincount(at_f, minlength=size) - np.bincount(at_e, minlength=size)).reshape(n_t, width)
+    G = np.cumsum(const, axis=1)[:, :nbd] + np.cumsum(inside, axis=1)[:, :nbd] * bounds[None, :]
     cnt = np.rint(np.diff(G, axis=1)).astype(np.int64)  # (n_t, slabs)
     return cnt.T.reshape(nbd - 1, nta, ntb)
 
