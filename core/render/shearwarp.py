@@ -1305,25 +1305,34 @@ class _Warp:
                 self.sep = ("a_by_row", self._axis(a[:, 0], na), self._axis(b[0], nb))
         if self.sep is not None:
             return
-        inside = (a >= -1) & (a <= na) & (b >= -1) & (b <= nb) & np.isfinite(a) & np.isfinite(b)
-        a = np.where(inside, a, -2.0)
-        b = np.where(inside, b, -2.0)
+        # (NaN compares false, so non-finite positions fall outside as well)
+        inside = ((a >= -1) & (a <= na) & (b >= -1) & (b <= nb)).reshape(-1)
+        a = np.where(inside, a.reshape(-1), -2.0)
+        b = np.where(inside, b.reshape(-1), -2.0)
         a0 = np.floor(a)
         b0 = np.floor(b)
-        self.fa = (a - a0).astype(np.float32).reshape(-1)
-        self.fb = (b - b0).astype(np.float32).reshape(-1)
-        ia = a0.astype(np.int64) + 1  # padded image coordinates
-        ib = b0.astype(np.int64) + 1
+        self.fa = (a - a0).astype(np.float32)
+        self.fb = (b - b0).astype(np.float32)
+        # padded image coordinates: inside, a0 + 1 lies in 0..na + 1 and only a0 + 2 needs clamping
+        # (outside, both become 0: a = -2)
         w = nb + 2
-        ia0 = np.clip(ia, 0, na + 1)
-        ia1 = np.clip(ia + 1, 0, na + 1)
-        ib0 = np.clip(ib, 0, nb + 1)
-        ib1 = np.clip(ib + 1, 0, nb + 1)
-        self.i00 = (ia0 * w + ib0).reshape(-1)
-        self.i01 = (ia0 * w + ib1).reshape(-1)
-        self.i10 = (ia1 * w + ib0).reshape(-1)
-        self.i11 = (ia1 * w + ib1).reshape(-1)
-        self.inside = inside.reshape(-1)
+        ia0 = a0.astype(np.int64)
+        ia0 += 1
+        np.maximum(ia0, 0, out=ia0)
+        ib0 = b0.astype(np.int64)
+        ib0 += 1
+        np.maximum(ib0, 0, out=ib0)
+        ia1 = np.minimum(ia0 + 1, na + 1)
+        ia1[~inside] = 0
+        ib1 = np.minimum(ib0 + 1, nb + 1)
+        ib1[~inside] = 0
+        ia0 *= w
+        ia1 *= w
+        self.i00 = ia0 + ib0
+        self.i01 = ia0 + ib1
+        self.i10 = ia1 + ib0
+        self.i11 = ia1 + ib1
+        self.inside = inside
 
     @staticmethod
     def _axis(x, n):
