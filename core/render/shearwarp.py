@@ -1373,40 +1373,24 @@ class _Warp:
         pad[...] = fill
         pad[1:-1, 1:-1] = img
         flat = pad.reshape(((na + 2) * (nb + 2),) + tail)
-        if tail == (4,):
-            return self._rgba(flat, fill)
-        ex = (slice(None),) + (None,) * len(tail)
-        fb = self.fb[ex]
-        fa = self.fa[ex]
-        top = flat.take(self.i00, axis=0)
-        t2 = flat.take(self.i01, axis=0)
-        t2 -= top
-        t2 *= fb
-        top += t2
-        bot = flat.take(self.i10, axis=0)
-        b2 = flat.take(self.i11, axis=0)
-        b2 -= bot
-        b2 *= fb
-        bot += b2
-        bot -= top
-        bot *= fa
-        top += bot
-        if not np.all(self.inside):
-            top[~self.inside] = fill
-        return top.reshape(self.shape + tail)
+        if tail == (4,) and pad.dtype == np.float32:
+            # RGBA: each gather takes 16-byte items and the weights are repeated per channel once, so
+            # no pass broadcasts over the short channel axis (4.3 ms against 6.4 ms, 512^2 oblique,
+            # warm; bit-identical)
+            if getattr(self, "_f4", None) is None:
+                self._f4 = (np.repeat(self.fa, 4).reshape(-1, 4), np.repeat(self.fb, 4).reshape(-1, 4))
+            fa, fb = self._f4
+            rows = flat.view(_ROW16).reshape(-1)
 
-    def _rgba(self, flat, fill):
-        """The general lookup of (n, 4) float32 rows: each gather takes 16-byte items, and the weights
-        are repeated per channel once, so no pass broadcasts over the short channel axis (4.3 ms
-        against 6.4 ms for the broadcasting form above, 512^2 oblique, warm; bit-identical)."""
-        if getattr(self, "_f4", None) is None:
-            self._f4 = (np.repeat(self.fa, 4).reshape(-1, 4), np.repeat(self.fb, 4).reshape(-1, 4))
-        fa, fb = self._f4
-        rows = flat.view(_ROW16).reshape(-1)
+            def take(ix):
+                return rows.take(ix).view(np.float32).reshape(-1, 4)
+        else:
+            ex = (slice(None),) + (None,) * len(tail)
+            fb = self.fb[ex]
+            fa = self.fa[ex]
 
-        def take(ix):
-            return rows.take(ix).view(np.float32).reshape(-1, 4)
-
+            def take(ix):
+                return flat.take(ix, axis=0)
         top = take(self.i00)
         t2 = take(self.i01)
         t2 -= top
@@ -1422,7 +1406,7 @@ class _Warp:
         top += bot
         if not np.all(self.inside):
             top[~self.inside] = fill
-        return top.reshape(self.shape + (4,))
+        return top.reshape(self.shape + tail)
 
 
 def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion, interpolation: str = "linear",
@@ -1589,6 +1573,17 @@ def _merge_worker_stats(stats, parts, shape) -> None:
                                      - stats["samples_skipped"] - stats["samples_terminated"])
 
 
+def _split_setup(plan, mode, stats, kw):
+    """What the parent of a slab split needs before forking: (brick, ms, starts, ends, brick scores
+    in (u, v, p) order); it also counts the brute-force samples once (the workers do not)."""
+    bricks = kw.get("bricks")
+    brick = bricks.brick if bricks is not None else 8
+    ms, starts, ends = _slab_ranges(plan, mode, brick)
+    S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
+    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
+    return brick, ms, starts, ends, S_uvp
+
+
 def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: int):
     """Order-free modes (MIP, MinIP, X-ray, average): forked workers take whole slabs from a shared queue.
 
@@ -1599,12 +1594,8 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     stays exact: a worker skips a brick only when its own partial maximum already reaches the
     brick's largest value, and the combined maximum is at least that.
     """
-    bricks = kw.get("bricks")
-    brick = bricks.brick if bricks is not None else 8
-    ms, starts, ends = _slab_ranges(plan, mode, brick)
-    S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
+    brick, ms, starts, ends, S_uvp = _split_setup(plan, mode, stats, kw)
     order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
-    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
     # every worker's state is shared, so that each can skip by the others' partial maxima as well
     states = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes)]
     for w_st in states:
@@ -1695,12 +1686,8 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     so the images differ by less than the early-termination bound ``1 - termination`` (and the
     importance focus mask, which marks the rays that sampled the focus, may hold such rays too).
     """
-    bricks = kw.get("bricks")
-    brick = bricks.brick if bricks is not None else 8
-    ms, starts, ends = _slab_ranges(plan, mode, brick)
-    S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
+    brick, ms, starts, ends, S_uvp = _split_setup(plan, mode, stats, kw)
     runs = _depth_chunks(plan, S_uvp, ms, starts, ends, brick, processes)
-    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
     n_slabs = int(starts.size)
     max_runs = len(runs) + processes * max(1, int(math.ceil(math.log2(n_slabs + 1))))
     # fresh shared mappings read as zeros (and take no memory until written): copy the initial state
