@@ -1163,6 +1163,14 @@ def _tile_reduce(x, t, fn):
     return fn(rows.reshape(na // t, nb // t, t), axis=2)
 
 
+def _tile_count(mask, t):
+    """True values of a bool (NA, NB) image per t x t tile -> (NA/t, NB/t) integers."""
+    na, nb = mask.shape[:2]
+    dt = np.uint8 if t * t < 256 else np.int32
+    rows = np.add.reduce(mask.reshape(na // t, t, nb), axis=1, dtype=dt)
+    return np.add.reduce(rows.reshape(na // t, nb // t, t), axis=2, dtype=dt)
+
+
 def _range_max(S2, lo_u, hi_u, lo_v, hi_v):
     """max of S2[bu, bv] over bu in [lo_u[i], hi_u[i]], bv in [lo_v[j], hi_v[j]] -> (len(lo_u), len(lo_v))."""
     ku = int((hi_u - lo_u).max()) + 1 if lo_u.size else 1
@@ -1176,22 +1184,36 @@ def _range_max(S2, lo_u, hi_u, lo_v, hi_v):
     return M2
 
 
-def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv):
-    """For tiles with some terminated rays: does any *live* ray of the tile meet a non-empty brick?"""
+def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes=None):
+    """For tiles with some terminated rays: does any *live* ray of the tile meet a non-empty brick?
+
+    ``planes`` = (m0, m1): count only rays that sample some plane m0 <= m < m1.  Only the live
+    rays of the mixed tiles are looked at.
+    """
     NB = plan.NB
     tiles = np.flatnonzero(mixed.reshape(-1))
-    pix = tile_pix[tiles]  # (n, T*T)
-    live = alive.reshape(-1)[pix]
+    pix_t = tile_pix[tiles]  # (n, T*T)
+    live = alive.reshape(-1)[pix_t]
+    if planes is not None:
+        m0, m1 = planes
+        live &= np.minimum(plan.me.reshape(-1)[pix_t], m1) > np.maximum(plan.mf.reshape(-1)[pix_t], m0)
+    owner = np.nonzero(live)[0]  # the tile (row of pix_t) of every live ray
+    pix = pix_t[live]
+    if pix.size == 0:
+        return np.zeros(mixed.shape, bool)
     a = pix // NB
     b = pix - a * NB
     lo, hi = plan.lo_uvp, plan.hi_uvp
     maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
-    ua = [mp[0] + mp[1] * a for mp in maps]
-    vb = [mp[2] + mp[3] * b for mp in maps]
-    bu0 = np.clip(np.floor(np.clip(np.minimum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)
-    bu1 = np.clip(np.floor(np.clip(np.maximum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)
-    bv0 = np.clip(np.floor(np.clip(np.minimum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)
-    bv1 = np.clip(np.floor(np.clip(np.maximum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)
+    # brick ranges are separable: per intermediate row along u, per column along v
+    ar = np.arange(plan.NA, dtype=np.float64)
+    br = np.arange(NB, dtype=np.float64)
+    ua = [mp[0] + mp[1] * ar for mp in maps]
+    vb = [mp[2] + mp[3] * br for mp in maps]
+    bu0 = np.clip(np.floor(np.clip(np.minimum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)[a]
+    bu1 = np.clip(np.floor(np.clip(np.maximum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)[a]
+    bv0 = np.clip(np.floor(np.clip(np.minimum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)[b]
+    bv1 = np.clip(np.floor(np.clip(np.maximum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)[b]
     ku = int((bu1 - bu0).max()) + 1
     kv = int((bv1 - bv0).max()) + 1
     val = np.zeros(pix.shape, S2.dtype)
@@ -1199,7 +1221,8 @@ def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv):
         ii = np.minimum(bu0 + du, bu1)
         for dv in range(kv):
             np.maximum(val, S2[ii, np.minimum(bv0 + dv, bv1)], out=val)
-    need = ((val > 0.5) & live).any(axis=1)
+    need = np.zeros(tiles.size, bool)
+    need[owner[val > 0.5]] = True
     out = np.zeros(mixed.shape, bool)
     out.reshape(-1)[tiles] = need
     return out
@@ -1901,18 +1924,21 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             front_trans = mode.front_transmittance(fronts) if fronts else None
             alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
             if alive is not None:
-                t_alive = _tile_reduce(alive, T, np.any)
+                # live rays per tile, one pass: any (the tile goes on) and all (no per-ray look needed)
+                n_alive = _tile_count(alive, T)
+                t_alive = n_alive > 0
             else:
                 t_alive = np.ones((NTa, NTb), bool)
             dead = in_slab & ~t_alive
             newly = dead & ~counted_dead
             if np.any(newly):
-                rem = np.maximum(me - np.maximum(mf, m0), 0) > 0
+                # the rays of the newly dead tiles that still had samples from here on
+                pix = tile_pix[np.flatnonzero(newly.reshape(-1))].reshape(-1)
+                gone = pix[(me.reshape(-1)[pix] > np.maximum(mf.reshape(-1)[pix], m0)) & ~alive.reshape(-1)[pix]]
                 if dead_rays is None:
-                    stats["rays_terminated_early"] += int(_tile_reduce(rem & ~alive, T, np.sum)[newly].sum())
+                    stats["rays_terminated_early"] += int(gone.size)
                 else:
-                    newly_pix = np.repeat(np.repeat(newly, T, axis=0), T, axis=1)
-                    dead_rays |= rem & ~alive & newly_pix
+                    dead_rays.reshape(-1)[gone] = True
                 counted_dead |= newly
             active = in_slab & t_alive
             # brick ranges of every tile row/column over this slab's planes
@@ -1948,11 +1974,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                     needs = tmax > _tile_reduce(np.where(in_pix, meas, np.float32(np.inf)), T, np.min)
                 if alive is not None and meas is None:
                     # tiles mixing terminated rays with rays that only see empty bricks: look per ray
-                    mixed = active & needs & ~_tile_reduce(alive, T, np.all)
+                    mixed = active & needs & (n_alive < T * T)
                     if np.any(mixed):
-                        in_pix = np.minimum(me, m1) > np.maximum(mf, m0)
-                        needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive & in_pix, tile_pix, Pa, Pb, B,
-                                                                nbu, nbv)
+                        needs &= ~mixed | _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv,
+                                                                planes=(m0, m1))
                 empty = active & ~needs
                 active &= needs
                 if hasattr(mode, "interrupt") and np.any(empty):
