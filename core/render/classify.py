@@ -171,11 +171,14 @@ class Classifier:
     # ------------------------------------------------------------------ empty space
     def zero_between(self, lo_values, hi_values) -> np.ndarray:
         """True where every table entry used by values in ``[lo, hi]`` has opacity 0 (vectorised)."""
+        i0, i1 = self._entries_between(lo_values, hi_values)
+        return (self._nz_prefix[i1 + 1] - self._nz_prefix[i0]) == 0
+
+    def _entries_between(self, lo_values, hi_values):
+        """First and last table entries (int64, clamped) used by values ``lo`` and ``hi``."""
         i0 = np.clip(np.floor(np.asarray(lo_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
         i1 = np.clip(np.floor(np.asarray(hi_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
-        i0 = i0.astype(np.int64)
-        i1 = i1.astype(np.int64)
-        return (self._nz_prefix[i1 + 1] - self._nz_prefix[i0]) == 0
+        return i0.astype(np.int64), i1.astype(np.int64)
 
     def min_tau_between(self, lo_values, hi_values) -> np.ndarray:
         """The smallest extinction per mm of the table entries used by values in ``[lo, hi]`` (vectorised).
@@ -189,10 +192,8 @@ class Classifier:
                 prev, h = levels[-1], 1 << (len(levels) - 1)
                 levels.append(np.minimum(prev[:-h], prev[h:]))
             self._cache["tau_min_levels"] = levels
-        i0 = np.clip(np.floor(np.asarray(lo_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
-        i1 = np.clip(np.floor(np.asarray(hi_values, dtype=np.float64) * self.scale + self.offset), 0, self.size - 1)
-        i0 = i0.astype(np.int64)
-        i1 = np.maximum(i1.astype(np.int64), i0)
+        i0, i1 = self._entries_between(lo_values, hi_values)
+        i1 = np.maximum(i1, i0)
         lev = np.floor(np.log2(i1 - i0 + 1)).astype(np.int64)
         out = np.empty(i0.shape, np.float32)
         for k in np.unique(lev):

@@ -1163,6 +1163,11 @@ def _tile_reduce(x, t, fn):
     return fn(rows.reshape(na // t, nb // t, t), axis=2)
 
 
+def _brick_index(coord, lo, hi, B: int, n: int) -> np.ndarray:
+    """Brick index (0..n - 1) of continuous index coordinates, clamped to the region [lo, hi] first."""
+    return np.clip(np.floor(np.clip(coord, lo, hi) / B), 0, n - 1).astype(np.intp)
+
+
 def _tile_count(mask, t):
     """True values of a bool (NA, NB) image per t x t tile -> (NA/t, NB/t) integers."""
     na, nb = mask.shape[:2]
@@ -1210,10 +1215,10 @@ def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, p
     br = np.arange(NB, dtype=np.float64)
     ua = [mp[0] + mp[1] * ar for mp in maps]
     vb = [mp[2] + mp[3] * br for mp in maps]
-    bu0 = np.clip(np.floor(np.clip(np.minimum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)[a]
-    bu1 = np.clip(np.floor(np.clip(np.maximum(*ua), lo[0], hi[0]) / B), 0, nbu - 1).astype(np.intp)[a]
-    bv0 = np.clip(np.floor(np.clip(np.minimum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)[b]
-    bv1 = np.clip(np.floor(np.clip(np.maximum(*vb), lo[1], hi[1]) / B), 0, nbv - 1).astype(np.intp)[b]
+    bu0 = _brick_index(np.minimum(*ua), lo[0], hi[0], B, nbu)[a]
+    bu1 = _brick_index(np.maximum(*ua), lo[0], hi[0], B, nbu)[a]
+    bv0 = _brick_index(np.minimum(*vb), lo[1], hi[1], B, nbv)[b]
+    bv1 = _brick_index(np.maximum(*vb), lo[1], hi[1], B, nbv)[b]
     ku = int((bu1 - bu0).max()) + 1
     kv = int((bv1 - bv0).max()) + 1
     val = np.zeros(pix.shape, S2.dtype)
@@ -1836,7 +1841,7 @@ def _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick: int):
     lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
     for si in range(int(starts.size)):
         P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
-        b0, b1 = np.clip(np.floor(np.clip(P, lo_p, hi_p) / brick), 0, n_bp - 1).astype(int)
+        b0, b1 = _brick_index(P, lo_p, hi_p, brick, n_bp)
         yield S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
 
 
@@ -1949,10 +1954,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             u_hi = np.max([mp[0] + mp[1] * (a_tile0 + T - 1) for mp in maps], axis=0)
             v_lo = np.min([mp[2] + mp[3] * b_tile0 for mp in maps], axis=0)
             v_hi = np.max([mp[2] + mp[3] * (b_tile0 + T - 1) for mp in maps], axis=0)
-            bu_lo = np.clip(np.floor(np.clip(u_lo, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
-            bu_hi = np.clip(np.floor(np.clip(u_hi, lo[0], hi[0]) / B), 0, nbu - 1).astype(np.int64)
-            bv_lo = np.clip(np.floor(np.clip(v_lo, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
-            bv_hi = np.clip(np.floor(np.clip(v_hi, lo[1], hi[1]) / B), 0, nbv - 1).astype(np.int64)
+            bu_lo = _brick_index(u_lo, lo[0], hi[0], B, nbu)
+            bu_hi = _brick_index(u_hi, lo[0], hi[0], B, nbu)
+            bv_lo = _brick_index(v_lo, lo[1], hi[1], B, nbv)
+            bv_hi = _brick_index(v_hi, lo[1], hi[1], B, nbv)
             bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
             bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
             if S_uvp is not None and np.any(active):
