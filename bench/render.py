@@ -18,7 +18,9 @@ plots ``docs/img/render_*.png``:
    included) and image difference; ours renders with its default, two forked
    processes on this machine (``--processes``: slabs for MIP and MinIP, row
    bands for compositing), and is also timed in one process in the same run; early termination + skipping sample reduction
-   with CT-Colon-Wall.
+   with CT-Colon-Wall.  Both sides are timed on repeated renders of the same view (VTK keeps
+   its gradient and normal tables, ours the view's plan, slab tile counts and warp: see
+   ``shearwarp.view_plan``); the first render of each is reported beside them.
 2. Step size vs RMS error against a fine-step reference (the ray caster at
    1/8 mm with exact path coverage) vs time, per mode, with and without
    early termination and skipping.
@@ -43,6 +45,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 from voxel_voyage.core.render import render, view_camera
+from voxel_voyage.core.render.shearwarp import clear_view_cache
 from voxel_voyage.core.transfer import load_preset
 from voxel_voyage.core.volume import Volume
 
@@ -214,6 +217,10 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
                "processes": res.stats.get("processes", 1),
                "samples": res.stats["samples"], "samples_skipped": res.stats["samples_skipped"],
                "rays_terminated_early": res.stats["rays_terminated_early"]}
+        # a first render of the view (its plan, slab tile counts and warp made afresh), like VTK's first
+        clear_view_cache()
+        _, t_first, _ = best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), 1)
+        row["ours_first_s"] = f"{t_first:.3f}"
         if compare_one_process and res.stats.get("processes", 1) > 1:
             # the same render in one process, in the same run: what the forked bands buy on this machine
             _, t_one, _ = best_of(lambda: render(vol, camera=cam, threads=threads, processes=1, **kw), repeats)
@@ -382,12 +389,14 @@ if t:
     ours = [float(r["ours_s"]) for r in t]
     vtk = [float(r["ref_s"]) for r in t]
     vtk_first = [float(r["ref_first_s"]) for r in t]
+    ours_first = [float(r["ours_first_s"]) for r in t]
     y = list(range(len(t)))
     procs = sorted({int(r.get("processes", 1) or 1) for r in t})
     who = "1 process" if procs == [1] else "/".join(map(str, procs)) + " forked processes"
-    ax.barh([i + 0.27 for i in y], ours, 0.27, label=f"Voxel Voyage (numpy, {who})")
-    ax.barh(y, vtk, 0.27, label="VTK fixed-point ray caster, repeated render (2 threads)")
-    ax.barh([i - 0.27 for i in y], vtk_first, 0.27, label="VTK first render (gradient/normal set-up)")
+    ax.barh([i + 0.3 for i in y], ours_first, 0.2, color="#a6c8e8", label="Voxel Voyage, first render of the view")
+    ax.barh([i + 0.1 for i in y], ours, 0.2, color="#1f77b4", label=f"Voxel Voyage (numpy, {who}), repeated render")
+    ax.barh([i - 0.1 for i in y], vtk, 0.2, color="#ff7f0e", label="VTK fixed-point ray caster, repeated render (2 threads)")
+    ax.barh([i - 0.3 for i in y], vtk_first, 0.2, color="#ffc58a", label="VTK first render (gradient/normal set-up)")
     ax.set_yticks(y)
     ax.set_yticklabels(names, fontsize=7)
     ax.set_xlabel("seconds (best of N)")
@@ -481,7 +490,7 @@ def main(argv=None) -> int:
     tmp = jpath.with_suffix(".tmp")
     tmp.write_text(json.dumps(result, indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     os.replace(tmp, jpath)
-    cols = ["volume", "case", "processes", "ours_s", "ours_cpu_s", "ours_1_process_s",
+    cols = ["volume", "case", "processes", "ours_s", "ours_cpu_s", "ours_first_s", "ours_1_process_s",
             f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
             "ref_1_thread_s", "ratio_vs_1_thread",
             "cpu_ratio", "target", "met",

@@ -53,7 +53,8 @@ from .geometry import ClipRegion, ray_intervals
 from .modes import _ROW16, MIP, Average, Composite, MinIP, Mode, SampleContext, XRay
 from .sampling import extract_block
 
-__all__ = ["shear_warp", "ShearWarpPlan", "NotSupported"]
+__all__ = ["shear_warp", "ShearWarpPlan", "NotSupported", "view_plan", "clear_view_cache", "VIEW_CACHE_SIZE",
+           "VIEW_CACHE_MAX_MB"]
 
 TILE = 8
 
@@ -432,6 +433,7 @@ class ShearWarpPlan:
         b = copy.copy(self)
         b.__dict__.pop("_valid_rects", None)  # they depend on the rows
         b.__dict__.pop("_memo", None)
+        b._view_memo = {}
         r0, r1 = a_lo - h_lo, a_hi + h_hi
         b.U0 = self.U0 + r0 * self.hu
         b.NA = r1 - r0
@@ -455,11 +457,44 @@ class ShearWarpPlan:
         return b
 
     def memo(self, key, make):
-        """``make()``, computed once per plan and key (a forked worker finds what its parent computed)."""
+        """``make()``, computed once per render and key (a forked worker finds what its parent computed)."""
         memo = self.__dict__.setdefault("_memo", {})
         if key not in memo:
             memo[key] = make()
         return memo[key]
+
+    def view_memo(self, key, make):
+        """``make()``, computed once per view: it stays with the plan in the view cache
+        (:func:`view_plan`), so it must depend on the geometry alone (the rays, planes and slabs),
+        never on the mode, its transfer function or the voxel values, and nobody may change it."""
+        memo = self.__dict__.setdefault("_view_memo", {})
+        hit = memo.get(key)
+        if hit is None:
+            hit = memo[key] = make()
+        return hit
+
+    def band_plan(self, a_lo: int, a_hi: int, h_lo: int = 0, h_hi: int = 0) -> "ShearWarpPlan":
+        """:meth:`band` for one render (the band's geometry is remembered with this view)."""
+        return self.view_memo(("band", a_lo, a_hi, h_lo, h_hi), lambda: self.band(a_lo, a_hi, h_lo, h_hi)).for_render()
+
+    def for_render(self) -> "ShearWarpPlan":
+        """A shallow copy for one render: its own :meth:`memo`, the view's :meth:`view_memo` shared."""
+        import copy
+
+        self.__dict__.setdefault("_view_memo", {})
+        self.__dict__.setdefault("_valid_rects", {})
+        b = copy.copy(self)
+        b.__dict__.pop("_memo", None)
+        return b
+
+    @property
+    def brute_force_samples(self) -> int:
+        """Samples of every ray between its first and last plane (no skipping, no termination)."""
+        return self.view_memo("brute_force_samples", lambda: int(np.maximum(self.me - self.mf, 0).sum()))
+
+    def warp(self) -> "_Warp":
+        """The final warp of this view (intermediate image to picture), made once per view."""
+        return self.view_memo("warp", lambda: _Warp(self.NA, self.NB, *self.final_coords()))
 
     def valid_rects(self, m0: int, m1: int) -> list:
         """:meth:`valid_rect` of planes m0..m1 - 1 in one vectorised pass (also remembered for it)."""
@@ -541,6 +576,73 @@ class ShearWarpPlan:
 
 
 # ----------------------------------------------------------------------------- resampling
+#: views whose plans are kept (re-rendering a view with another mode or transfer function, as the
+#: panel's preview and a batch of presets do, skips the per-view set-up: rays, slab tile counts, warp)
+VIEW_CACHE_SIZE = 3
+#: and at most this much memory in all (a 512^2 view holds about 14 MB)
+VIEW_CACHE_MAX_MB = 256.0
+_VIEW_CACHE: "dict[tuple, ShearWarpPlan]" = {}
+
+
+def _held_bytes(obj, depth: int = 0) -> int:
+    """Bytes of the arrays a cached plan holds (its attributes, view memo, band plans and warp)."""
+    if isinstance(obj, np.ndarray):
+        return int(obj.nbytes)
+    if depth > 4:
+        return 0
+    if isinstance(obj, dict):
+        vals = obj.values()
+    elif isinstance(obj, (list, tuple)):
+        vals = obj
+    elif isinstance(obj, (ShearWarpPlan, _Warp)):
+        vals = obj.__dict__.values()
+    else:
+        return 0
+    return sum(_held_bytes(v, depth + 1) for v in vals)
+
+
+def _view_key(volume, camera, region: ClipRegion, step_mm: float, plane_offset: float, intermediate_scale):
+    up = tuple(float(x) for x in np.asarray(camera.up, dtype=np.float64).reshape(-1))
+    return (np.asarray(volume.affine, np.float64).tobytes(), tuple(volume.shape), tuple(volume.voxels.strides),
+            camera.position_mm, camera.look_at_mm, up, camera.projection,
+            None if camera.width_mm is None else float(camera.width_mm),
+            None if camera.fov_deg is None else float(camera.fov_deg), tuple(camera.image_size),
+            np.asarray(region.lo, np.float64).tobytes(), np.asarray(region.hi, np.float64).tobytes(),
+            np.asarray(region.planes, np.float64).shape, np.asarray(region.planes, np.float64).tobytes(),
+            float(step_mm), float(plane_offset), None if intermediate_scale is None else float(intermediate_scale))
+
+
+def view_plan(volume, camera, region: ClipRegion, step_mm: float, *, plane_offset: float = 0.5,
+              intermediate_scale: float | None = None) -> ShearWarpPlan:
+    """The :class:`ShearWarpPlan` of a view for one render, from the view cache where it was made before.
+
+    The plan depends only on the geometry (the volume's shape, memory layout and affine, the
+    camera, the clip region, the step and the plane offset), never on the voxel values, so a hit
+    is exact; the :data:`VIEW_CACHE_SIZE` views used last are kept, within
+    :data:`VIEW_CACHE_MAX_MB` (the view just asked for always stays).
+    """
+    key = _view_key(volume, camera, region, step_mm, plane_offset, intermediate_scale)
+    plan = _VIEW_CACHE.pop(key, None)
+    if plan is None:
+        plan = ShearWarpPlan(volume, camera, region, step_mm, plane_offset=plane_offset,
+                             intermediate_scale=intermediate_scale)
+        for val in plan.__dict__.values():
+            if isinstance(val, np.ndarray):
+                val.setflags(write=False)  # shared by every render of the view
+    _VIEW_CACHE[key] = plan  # the newest last
+    while len(_VIEW_CACHE) > max(0, int(VIEW_CACHE_SIZE)):
+        _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
+    # the older views are complete by now (the newest one fills its memo during its render)
+    while len(_VIEW_CACHE) > 1 and sum(map(_held_bytes, _VIEW_CACHE.values())) > VIEW_CACHE_MAX_MB * 2 ** 20:
+        _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
+    return plan.for_render()
+
+
+def clear_view_cache() -> None:
+    """Forget every cached view (benchmarks of a first render, tests)."""
+    _VIEW_CACHE.clear()
+
+
 class _Block:
     """Float32 slices of one slab, edge-replicated, covering every position the slab's planes need."""
 
@@ -1459,8 +1561,8 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     """
     t_start = time.perf_counter()
     nearest = interpolation == "nearest"
-    plan = ShearWarpPlan(volume, camera, region, step_mm, plane_offset=mode.plane_offset,
-                         intermediate_scale=intermediate_scale)
+    plan = view_plan(volume, camera, region, step_mm, plane_offset=mode.plane_offset,
+                     intermediate_scale=intermediate_scale)
     vox = volume.voxels
     NA, NB, T = plan.NA, plan.NB, plan.tile
     NTa, NTb = NA // T, NB // T
@@ -1476,7 +1578,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     else:
         kw = dict(interpolation=interpolation, skipping=skipping, bricks=bricks, beta=beta, importance=importance,
                   labels=labels, focus_labels=focus_labels, dense_fraction=dense_fraction)
-        processes = parallel.choose_processes(processes, int(np.maximum(plan.me - plan.mf, 0).sum()))
+        processes = parallel.choose_processes(processes, plan.brute_force_samples)
         if processes > 1 and getattr(mode, "order_free", False) and plan.m_hi > plan.m_lo:
             _run_depth_split(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
             stats["threads"] = 1
@@ -1494,8 +1596,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             stats["threads"] = 1 if processes > 1 else len(bands)
         stats.setdefault("processes", 1)  # _run_bands records how many processes really rendered
     res = mode.finish(st)
-    a, b = plan.final_coords()
-    warp = _Warp(plan.NA, plan.NB, a, b)
+    warp = plan.warp()
     out = {}
     for key, arr in res.items():
         if key == "image" and isinstance(mode, (MIP, MinIP, Average)):
@@ -1534,7 +1635,7 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
     for n, (a_lo, a_hi) in enumerate(bands):
         h_lo = T_ if a_lo > 0 else 0
         h_hi = T_ if a_hi < plan.NA else 0
-        sub_plan = plan.band(a_lo, a_hi, h_lo, h_hi)
+        sub_plan = plan.band_plan(a_lo, a_hi, h_lo, h_hi)
         sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
         sub_stats = {k: 0 for k in _BAND_STATS}
         prog = progress if n == 0 else None
@@ -1608,7 +1709,7 @@ def _split_setup(plan, mode, stats, kw):
     brick = bricks.brick if bricks is not None else 8
     ms, starts, ends = _slab_ranges(plan, mode, brick)
     S_uvp = _brick_scores_uvp(plan, mode, bricks, kw.get("skipping"))
-    stats["samples_brute_force"] += int(np.maximum(plan.me - plan.mf, 0).sum())
+    stats["samples_brute_force"] += plan.brute_force_samples
     return brick, ms, starts, ends, S_uvp
 
 
@@ -1815,8 +1916,12 @@ def _brick_scores_uvp(plan, mode, bricks, skipping):
 def _slab_counts(plan, bounds) -> np.ndarray:
     """:func:`_slab_tile_counts` of the plan's rays for slab boundaries ``bounds`` (once per plan)."""
     bounds = np.asarray(bounds, np.int64)
-    return plan.memo(("slab_counts", bounds.tobytes()),
-                     lambda: _slab_tile_counts(plan.mf, plan.me, bounds, plan.tile))
+    def make():
+        cnt = _slab_tile_counts(plan.mf, plan.me, bounds, plan.tile)
+        cnt.setflags(write=False)  # shared by every render of the view
+        return cnt
+
+    return plan.view_memo(("slab_counts", bounds.tobytes()), make)
 
 
 def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
@@ -1845,6 +1950,23 @@ def _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick: int):
         yield S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
 
 
+def _plan_tiles(plan):
+    """Per tile of the intermediate image: the first and last planes of its rays (min and max of
+    each), whether any ray crosses the region, and the flat pixel indices of its rays."""
+    T, mf, me = plan.tile, plan.mf, plan.me
+    NTa, NTb = plan.NA // T, plan.NB // T
+    t_mf_min = _tile_reduce(np.where(me > 0, mf, np.iinfo(np.int32).max), T, np.min)
+    t_mf_max = _tile_reduce(np.where(me > 0, mf, 0), T, np.max)
+    t_me_min = _tile_reduce(np.where(me > 0, me, 0), T, np.min)
+    t_me_max = _tile_reduce(me, T, np.max)
+    tile_pix = (np.arange(plan.NA * plan.NB, dtype=np.int64).reshape(NTa, T, NTb, T).transpose(0, 2, 1, 3)
+                .reshape(NTa * NTb, T * T))
+    out = (t_mf_min, t_mf_max, t_me_min, t_me_max, t_me_max > 0, tile_pix)
+    for arr in out:
+        arr.setflags(write=False)  # shared by every render of the view
+    return out
+
+
 def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks, beta, importance, labels,
                focus_labels, dense_fraction, progress, slab_ids=None, count_brute_force: bool = True,
                peer_states=(), chunks=None, dead_rays=None):
@@ -1867,17 +1989,11 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     n_planes_total = plan.n_planes
     m_lo, m_hi = plan.m_lo, plan.m_hi
     if count_brute_force:
-        stats["samples_brute_force"] += int(np.maximum(me - mf, 0).sum())
+        stats["samples_brute_force"] += plan.brute_force_samples
     if m_hi <= m_lo:
         return
     # tiles
-    t_mf_min = _tile_reduce(np.where(me > 0, mf, np.iinfo(np.int32).max), T, np.min)
-    t_mf_max = _tile_reduce(np.where(me > 0, mf, 0), T, np.max)
-    t_me_min = _tile_reduce(np.where(me > 0, me, 0), T, np.min)
-    t_me_max = _tile_reduce(me, T, np.max)
-    tile_any = t_me_max > 0
-    tile_pix = (np.arange(NA * NB, dtype=np.int64).reshape(NTa, T, NTb, T).transpose(0, 2, 1, 3)
-                .reshape(NTa * NTb, T * T))
+    t_mf_min, t_mf_max, t_me_min, t_me_max, tile_any, tile_pix = plan.view_memo("tiles", lambda: _plan_tiles(plan))
     B = bricks.brick if bricks is not None else 8
     S_uvp = _brick_scores_uvp(plan, mode, bricks, skipping)
     focus_uvp = None
