@@ -285,3 +285,70 @@ def test_two_threads_give_the_same_image_as_one():
         b = render(vol, camera=cam, mode=mode, tf=cls, step_mm=0.5, threads=2)
         np.testing.assert_allclose(a.image, b.image, atol=2e-6)
         assert a.stats["samples_brute_force"] == b.stats["samples_brute_force"]
+
+
+# ----------------------------------------------------------------------------- sparse compositing
+class _FixedGradients:
+    """A sample context with a fixed gradient per sample (flat index), a headlight and a validity mask."""
+
+    prev = None
+    prev_valid = None
+    labels = None
+    frame = np.eye(3, dtype=np.float32)
+
+    def __init__(self, grads, valid):
+        self._g = grads
+        self.valid = valid
+
+    def gradient(self, sel):
+        return self._g[:, sel]
+
+    def view(self, sel):
+        return np.array([0.0, 0.0, 1.0], np.float32)
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "row block of an image", "transposed view"])
+@pytest.mark.parametrize("kw", [dict(shading="post"), dict(shading="post", gradient_modulation=True),
+                                dict(shading=None, gradient_modulation=True)])
+def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw):
+    """Shaded samples are looked up and composited only where they have opacity: the state must be
+    bit for bit what full-plane classification, shading, weighting and summing give, whatever the
+    layout of the state view, and the clear or invalid samples must leave their pixels alone."""
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.modes import _scale_channels
+
+    rng = np.random.default_rng(3)
+    cls = ramp_classifier(-200, 600, 0.6, shading={"enabled": True})
+    mode = build_mode("dvr", classifier=cls, **kw)
+    assert mode.needs_gradient
+    h, w = 23, 17
+    base = np.zeros((40, 30, 4), np.float32)
+    base[..., 3] = rng.random((40, 30)).astype(np.float32) * 0.9
+    base[..., :3] = base[..., 3:] * rng.random((40, 30, 3)).astype(np.float32)
+    if layout == "contiguous":
+        acc = base[:h].reshape(-1, 4)[:h * w].reshape(h, w, 4)
+    elif layout == "row block of an image":
+        acc = base[5:5 + h, 3:3 + w]
+    else:
+        acc = np.swapaxes(base[3:3 + w, 5:5 + h], 0, 1)
+    v = rng.uniform(-1500, 3500, (h, w)).astype(np.float32)  # outside the table on both sides too
+    v[:4] = -1000.0  # clear
+    grads = rng.normal(size=(3, h * w)).astype(np.float32)
+    grads[:, ::7] = 0.0  # zero gradients
+    valid = rng.random((h, w)) > 0.2
+    length = np.float32(0.7)
+    ctx = _FixedGradients(grads, valid)
+    before = np.array(acc)
+    # the full-plane reference: every sample classified, shaded where it counts, weighted and summed
+    ref = np.array(acc)
+    s = mode._gradient_effects(mode._classify_post(v, length), v, length, ctx)
+    wgt = np.subtract(np.float32(1.0), ref[..., 3])
+    wgt *= valid
+    _scale_channels(s, wgt)
+    ref += s
+    mode.sample({"rgba": acc}, v, length, ctx)
+    np.testing.assert_array_equal(acc, ref)
+    untouched = ~valid | (cls.alpha_at(float(length)).take(mode._post_index(v), mode="clip") <= 0)
+    assert np.any(untouched) and np.any(~untouched)
+    np.testing.assert_array_equal(acc[untouched], before[untouched])
+    assert np.all(np.isfinite(acc)) and np.all((acc[..., 3] >= 0) & (acc[..., 3] <= 1))

@@ -149,6 +149,53 @@ def _put_rows(flat, sel, rows):
         flat[sel] = rows
 
 
+def _take_rows(flat, sel):
+    """``flat[sel]`` for (n, 4) float32 rows, as 16-byte items when ``flat`` is C-contiguous."""
+    if flat.dtype == np.float32 and flat.ndim == 2 and flat.shape[1] == 4 and flat.flags.c_contiguous:
+        return flat.view(_ROW16).reshape(-1).take(sel).view(np.float32).reshape(-1, 4)
+    return flat[sel]
+
+
+def _pixel_rows(acc, sel):
+    """(rows, index): a (m, 4) view of the memory of ``acc`` (..., 4) and the rows of its pixels ``sel``
+    (flat C-order pixel numbers), for :func:`_take_rows` / :func:`_put_rows`; None where ``acc`` is
+    neither C-contiguous nor a 2D block of 16-byte pixels at a regular row stride."""
+    if acc.flags.c_contiguous:
+        return acc.reshape(-1, acc.shape[-1]), sel
+    if (acc.ndim != 3 or acc.dtype != np.float32 or acc.shape[-1] != 4 or acc.strides[2] != 4
+            or acc.strides[1] != 16 or acc.strides[0] % 16 or acc.shape[0] == 0 or acc.shape[1] == 0):
+        return None
+    h, w = acc.shape[:2]
+    step = acc.strides[0] // 16
+    if step < w:
+        return None
+    from numpy.lib.stride_tricks import as_strided
+
+    rows = as_strided(acc, shape=((h - 1) * step + w, 4), strides=(16, 4))
+    idx = sel // w
+    idx *= step - w
+    idx += sel
+    return rows, idx
+
+
+def _composite_rows(acc, sel, rows) -> None:
+    """Front-to-back *over* of premultiplied ``rows`` (k, 4) into the pixels ``sel`` of ``acc``, in place:
+    ``acc[p] += rows * (1 - acc[p].alpha)`` (``rows`` is scaled in place)."""
+    hit = _pixel_rows(acc, sel)
+    if hit is None:
+        at = np.unravel_index(sel, acc.shape[:-1])
+        cur = acc[at]
+    else:
+        flat, idx = hit
+        cur = _take_rows(flat, idx)
+    _scale_channels(rows, np.subtract(np.float32(1.0), cur[:, 3]))
+    cur += rows
+    if hit is None:
+        acc[at] = cur
+    else:
+        _put_rows(flat, idx, cur)
+
+
 def shade_blinn_phong(rgb, grad, view, params: ShadingParams):
     """Shaded colour ``rgb * (ka + kd |n.l|) + ks |n.h|**p`` with a headlight (l = h = view).
 
@@ -541,9 +588,14 @@ class Composite(Mode):
         return {"image": rgba, "coverage": (rgba[..., 3] > 0).astype(np.float32)}
 
     # ------------------------------------------------------------------ classification
+    def _post_index(self, v):
+        """Table entries of the values ``v`` (not clipped: every lookup clips)."""
+        cls = self.cls
+        return (v * np.float32(cls.scale) + np.float32(cls.offset)).astype(np.int32)
+
     def _classify_post(self, v, length):
         cls = self.cls
-        idx = (v * np.float32(cls.scale) + np.float32(cls.offset)).astype(np.int32)
+        idx = self._post_index(v)
         if np.isscalar(length):
             return cls.rgba_at(length).take(idx, axis=0, mode="clip")
         tau = cls.tau.take(idx, mode="clip")
@@ -613,6 +665,9 @@ class Composite(Mode):
             s = self._classify_pre(v, length)
         elif self.pre is not None:
             s = self._classify_preintegrated(v, length, ctx)
+        elif self.needs_gradient and np.isscalar(length):
+            self._sample_opaque_only(st["rgba"], v, length, ctx)
+            return
         else:
             s = self._classify_post(v, length)
         acc = st["rgba"]
@@ -624,6 +679,22 @@ class Composite(Mode):
             s = self._gradient_effects(s, v, length, ctx)
         _scale_channels(s, w)
         acc += s
+
+    def _sample_opaque_only(self, acc, v, length, ctx):
+        """Post-classified samples of one length with gradient effects: only the valid samples with
+        opacity > 0 are looked up, shaded and composited (the others add premultiplied zeros), so
+        the colour rows, weights and sums cost nothing where the transfer function is clear."""
+        cls = self.cls
+        idx = self._post_index(v)
+        ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+        if ctx.valid is not None:
+            ok &= np.asarray(ctx.valid, dtype=bool)
+        sel = np.flatnonzero(ok)
+        if sel.size == 0:
+            return
+        sub = cls.rgba_at(length).take(idx.reshape(-1).take(sel), axis=0, mode="clip")
+        self._shade_rows(sub, sel, ctx)
+        _composite_rows(acc, sel, sub)
 
     def _gradient_effects(self, s, v, length, ctx):
         """Gradient modulation, contour weighting and post-shading of the valid samples with opacity > 0.
@@ -638,8 +709,14 @@ class Composite(Mode):
         sel = np.flatnonzero(ok)
         if sel.size == 0:
             return s
-        g = ctx.gradient(sel)
         sub = flat.take(sel, axis=0)
+        self._shade_rows(sub, sel, ctx)
+        _put_rows(flat, sel, sub)
+        return s
+
+    def _shade_rows(self, sub, sel, ctx):
+        """Gradient effects on the premultiplied rows ``sub`` (k, 4) of the samples ``sel``, in place."""
+        g = ctx.gradient(sel)
         if self._gfac is not None or self.contour_exponent is not None:
             view = ctx.view(sel)
             c, mag = _cos_view(g, view)
@@ -665,8 +742,6 @@ class Composite(Mode):
                 for c in range(3):
                     ch = sub[:, c]
                     ch += spec
-        _put_rows(flat, sel, sub)
-        return s
 
 
 class Isosurface(Mode):
