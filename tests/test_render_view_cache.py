@@ -122,3 +122,20 @@ def test_the_cache_keeps_to_its_memory_budget():
         assert shearwarp._held_bytes(plan) > 1000
     finally:
         shearwarp.VIEW_CACHE_MAX_MB = old
+
+
+def test_renders_from_several_threads_share_the_cache_safely():
+    """Threads rendering overlapping views at once (a preview beside a batch) get their fresh images."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    vol = blob_volume(n=(28, 28, 24), dtype=np.int16)
+    cams = [view_camera(vol, view=None, azimuth_deg=az, elevation_deg=10, size=32) for az in (0, 25, 50, 75, 100)]
+    refs = [_fresh(vol, camera=c, mode="dvr", tf="CT-Bone", step_mm=0.8).image for c in cams]
+    shearwarp.clear_view_cache()
+    jobs = [k % len(cams) for k in range(30)]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        images = list(pool.map(lambda k: render(vol, camera=cams[k], mode="dvr", tf="CT-Bone", step_mm=0.8,
+                                                processes=1).image, jobs))
+    for k, img in zip(jobs, images):
+        np.testing.assert_array_equal(img, refs[k])
+    assert len(shearwarp._VIEW_CACHE) <= shearwarp.VIEW_CACHE_SIZE

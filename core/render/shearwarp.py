@@ -41,6 +41,7 @@ intermediate pixel reduce slabs of voxels directly (no resampling at all).
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import numpy as np
@@ -582,6 +583,7 @@ VIEW_CACHE_SIZE = 3
 #: and at most this much memory in all (a 512^2 view holds about 14 MB)
 VIEW_CACHE_MAX_MB = 256.0
 _VIEW_CACHE: "dict[tuple, ShearWarpPlan]" = {}
+_VIEW_CACHE_LOCK = threading.Lock()
 
 
 def _held_bytes(obj, depth: int = 0) -> int:
@@ -590,12 +592,13 @@ def _held_bytes(obj, depth: int = 0) -> int:
         return int(obj.nbytes)
     if depth > 4:
         return 0
+    # snapshots: another thread's render of a cached view may be adding to its memo
     if isinstance(obj, dict):
-        vals = obj.values()
+        vals = list(obj.values())
     elif isinstance(obj, (list, tuple)):
         vals = obj
     elif isinstance(obj, (ShearWarpPlan, _Warp)):
-        vals = obj.__dict__.values()
+        vals = list(obj.__dict__.values())
     else:
         return 0
     return sum(_held_bytes(v, depth + 1) for v in vals)
@@ -622,25 +625,29 @@ def view_plan(volume, camera, region: ClipRegion, step_mm: float, *, plane_offse
     :data:`VIEW_CACHE_MAX_MB` (the view just asked for always stays).
     """
     key = _view_key(volume, camera, region, step_mm, plane_offset, intermediate_scale)
-    plan = _VIEW_CACHE.pop(key, None)
+    with _VIEW_CACHE_LOCK:
+        plan = _VIEW_CACHE.pop(key, None)
     if plan is None:
         plan = ShearWarpPlan(volume, camera, region, step_mm, plane_offset=plane_offset,
                              intermediate_scale=intermediate_scale)
         for val in plan.__dict__.values():
             if isinstance(val, np.ndarray):
                 val.setflags(write=False)  # shared by every render of the view
-    _VIEW_CACHE[key] = plan  # the newest last
-    while len(_VIEW_CACHE) > max(0, int(VIEW_CACHE_SIZE)):
-        _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
-    # the older views are complete by now (the newest one fills its memo during its render)
-    while len(_VIEW_CACHE) > 1 and sum(map(_held_bytes, _VIEW_CACHE.values())) > VIEW_CACHE_MAX_MB * 2 ** 20:
-        _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
+    with _VIEW_CACHE_LOCK:
+        _VIEW_CACHE[key] = plan  # the newest last
+        while len(_VIEW_CACHE) > max(0, int(VIEW_CACHE_SIZE)):
+            _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
+        # the older views are complete by now (the newest one fills its memo during its render)
+        while (len(_VIEW_CACHE) > 1
+               and sum(_held_bytes(p) for p in _VIEW_CACHE.values()) > VIEW_CACHE_MAX_MB * 2 ** 20):
+            _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
     return plan.for_render()
 
 
 def clear_view_cache() -> None:
     """Forget every cached view (benchmarks of a first render, tests)."""
-    _VIEW_CACHE.clear()
+    with _VIEW_CACHE_LOCK:
+        _VIEW_CACHE.clear()
 
 
 class _Block:
