@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.lib.stride_tricks import as_strided
 
 from ..errors import ValidationError
 from .classify import Classifier, ShadingParams
@@ -169,8 +170,6 @@ def _pixel_rows(acc, sel):
     step = acc.strides[0] // 16
     if step < w:
         return None
-    from numpy.lib.stride_tricks import as_strided
-
     rows = as_strided(acc, shape=((h - 1) * step + w, 4), strides=(16, 4))
     idx = sel // w
     idx *= step - w
