@@ -1285,6 +1285,29 @@ def _tile_count(mask, t):
     return np.add.reduce(rows.reshape(na // t, nb // t, t), axis=2, dtype=dt)
 
 
+def _tile_brick_ranges(plan, m0: int, m1: int, needs_prev: bool, B: int):
+    """The bricks the tiles of the planes m0..m1 - 1 (and m0 - 1 for ``needs_prev``) can reach:
+    ``(Pa, Pb, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b))``, the first and last planes' positions,
+    per tile row / column the inclusive brick index ranges along u and v, and along p."""
+    T = plan.tile
+    lo, hi = plan.lo_uvp, plan.hi_uvp
+    nbu, nbv, n_bp = (int(math.ceil(n / B)) for n in plan.n_uvp)
+    a_tile0 = np.arange(plan.NA // T) * T
+    b_tile0 = np.arange(plan.NB // T) * T
+    Pa = float(plan.P_of(m0 - 1 if needs_prev else m0))
+    Pb = float(plan.P_of(m1 - 1))
+    maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
+    u_lo = np.min([mp[0] + mp[1] * a_tile0 for mp in maps], axis=0)
+    u_hi = np.max([mp[0] + mp[1] * (a_tile0 + T - 1) for mp in maps], axis=0)
+    v_lo = np.min([mp[2] + mp[3] * b_tile0 for mp in maps], axis=0)
+    v_hi = np.max([mp[2] + mp[3] * (b_tile0 + T - 1) for mp in maps], axis=0)
+    uv = (_brick_index(u_lo, lo[0], hi[0], B, nbu), _brick_index(u_hi, lo[0], hi[0], B, nbu),
+          _brick_index(v_lo, lo[1], hi[1], B, nbv), _brick_index(v_hi, lo[1], hi[1], B, nbv))
+    bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+    bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+    return Pa, Pb, uv, (bp_a, bp_b)
+
+
 def _range_max(S2, lo_u, hi_u, lo_v, hi_v):
     """max of S2[bu, bv] over bu in [lo_u[i], hi_u[i]], bv in [lo_v[j], hi_v[j]] -> (len(lo_u), len(lo_v))."""
     ku = int((hi_u - lo_u).max()) + 1 if lo_u.size else 1
@@ -1594,7 +1617,9 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             _run_depth_chunks(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
             stats["threads"] = 1
         else:
-            bands = _bands(plan, processes if processes > 1 else threads * band_split)
+            n_bands = processes if processes > 1 else threads * band_split
+            work = _band_work(plan, mode, bricks, skipping) if n_bands > 1 and plan.m_hi > plan.m_lo else None
+            bands = _bands(plan, n_bands, work)
             if len(bands) == 1:
                 _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
             else:
@@ -1874,15 +1899,17 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
 
 
-def _bands(plan, threads: int):
-    """Row bands of the intermediate image with about equal numbers of samples each."""
+def _bands(plan, threads: int, work=None):
+    """Row bands of the intermediate image with about equal numbers of samples each (``work``: per
+    row of tiles, the samples expected there; default: every sample of the rays)."""
     threads = max(1, int(threads))
     T = plan.tile
     nta = plan.NA // T
     if threads == 1 or nta < 2 * threads:
         return [(0, plan.NA)]
-    work = np.maximum(plan.me - plan.mf, 0).astype(np.float64).reshape(nta, T, plan.NB).sum(axis=(1, 2))
-    total = work.sum()
+    if work is None:
+        work = np.maximum(plan.me - plan.mf, 0).astype(np.float64).reshape(nta, T, plan.NB).sum(axis=(1, 2))
+    total = float(np.sum(work))
     if total <= 0:
         return [(0, plan.NA)]
     cum = np.cumsum(work)
@@ -1893,6 +1920,32 @@ def _bands(plan, threads: int):
         cuts.append(c)
     cuts.append(nta)
     return [(cuts[i] * T, cuts[i + 1] * T) for i in range(threads) if cuts[i + 1] > cuts[i]]
+
+
+def _band_work(plan, mode, bricks, skipping):
+    """Per row of tiles, the samples of the slabs' tiles whose bricks the mode does not skip, or None
+    (no skipping, or skipping by a per-ray running value): what row bands should share out equally.
+
+    Early termination is not known before rendering; skipping is, and it leaves the rows unequal
+    (CT-Bone on the colon phantom: row bands of equal path length took 18.3 M and 14.8 M samples).
+    """
+    S_uvp = _brick_scores_uvp(plan, mode, bricks, skipping)
+    if S_uvp is None or type(mode).skip_measure is not Mode.skip_measure:
+        return None
+
+    def make():
+        B = bricks.brick
+        ms, starts, ends = _slab_ranges(plan, mode, B)
+        cnt = _slab_counts(plan, np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]]))
+        work = np.zeros(plan.NA // plan.tile, np.float64)
+        for si in range(starts.size):
+            m0, m1 = int(ms[starts[si]]), int(ms[ends[si] - 1]) + 1
+            _, _, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = _tile_brick_ranges(plan, m0, m1, mode.needs_prev, B)
+            needs = _range_max(S_uvp[:, :, bp_a:bp_b + 1].max(axis=2), bu_lo, bu_hi, bv_lo, bv_hi) > 0.5
+            work += np.where(needs, cnt[si], 0).sum(axis=1)
+        return work
+
+    return plan.memo(("band_work", id(mode), id(bricks), bool(skipping)), make)
 
 
 def _slab_ranges(plan, mode, brick: int):
@@ -2008,14 +2061,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         fb = importance.focus_bricks(bricks, volume, focus_labels)
         focus_uvp = np.ascontiguousarray(np.transpose(fb.astype(np.float32), plan.perm))
         focus_seen = np.zeros((NTa, NTb), bool)
-    n_bp = int(math.ceil(plan.n_uvp[2] / B))
     nbu = int(math.ceil(plan.n_uvp[0] / B))
     nbv = int(math.ceil(plan.n_uvp[1] / B))
-    lo, hi = plan.lo_uvp, plan.hi_uvp
     needs_grad = mode.needs_gradient
     needs_prev = mode.needs_prev
-    a_tile0 = np.arange(NTa) * T
-    b_tile0 = np.arange(NTb) * T
     lab_vox = labels
     pre = mode.value_source == "tau_rgb"
     # slabs: consecutive planes in the same brick layers along p
@@ -2069,20 +2118,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                     dead_rays.reshape(-1)[gone] = True
                 counted_dead |= newly
             active = in_slab & t_alive
-            # brick ranges of every tile row/column over this slab's planes
-            Pa = float(plan.P_of(m0 - 1 if needs_prev else m0))
-            Pb = float(plan.P_of(m1 - 1))
-            maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
-            u_lo = np.min([mp[0] + mp[1] * a_tile0 for mp in maps], axis=0)
-            u_hi = np.max([mp[0] + mp[1] * (a_tile0 + T - 1) for mp in maps], axis=0)
-            v_lo = np.min([mp[2] + mp[3] * b_tile0 for mp in maps], axis=0)
-            v_hi = np.max([mp[2] + mp[3] * (b_tile0 + T - 1) for mp in maps], axis=0)
-            bu_lo = _brick_index(u_lo, lo[0], hi[0], B, nbu)
-            bu_hi = _brick_index(u_hi, lo[0], hi[0], B, nbu)
-            bv_lo = _brick_index(v_lo, lo[1], hi[1], B, nbv)
-            bv_hi = _brick_index(v_hi, lo[1], hi[1], B, nbv)
-            bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
-            bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+            Pa, Pb, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = _tile_brick_ranges(plan, m0, m1, needs_prev, B)
             if S_uvp is not None and np.any(active):
                 S2 = S_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
                 tmax = _range_max(S2, bu_lo, bu_hi, bv_lo, bv_hi)
