@@ -102,47 +102,6 @@ def test_order_free_modes_split_the_slabs_between_processes(colon, mode):
     np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
 
 
-def test_band_work_counts_the_samples_skipping_leaves_per_row_of_tiles(colon):
-    """Row bands share out the samples left after skipping: with early termination off and every
-    slab composited tile by tile (no dense boxes), the samples the engine takes in each row of tiles
-    are exactly :func:`_band_work`'s, and the bands split them about equally."""
-    from voxel_voyage.core.render.api import build_mode
-    from voxel_voyage.core.render.bricks import brick_grid
-    from voxel_voyage.core.render.classify import make_classifier
-    from voxel_voyage.core.render.geometry import clip_region
-    from voxel_voyage.core.render.shearwarp import _BAND_STATS, ShearWarpPlan, _band_work, _bands, _run_slabs
-    from voxel_voyage.core.transfer import load_preset
-
-    vol, _ = colon
-    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
-    cls = make_classifier(load_preset("CT-Bone"), hu_min=float(vol.voxels.min()), hu_max=float(vol.voxels.max()))
-    mode = build_mode("dvr", classifier=cls, shading=None, early_termination=None)
-    plan = ShearWarpPlan(vol, cam, clip_region(vol), 1.0, plane_offset=mode.plane_offset)
-    grid = brick_grid(vol.voxels, brick=8)
-    work = _band_work(plan, mode, grid, True)
-    T = plan.tile
-    assert work.shape == (plan.NA // T,)
-    brute = np.maximum(plan.me - plan.mf, 0).reshape(plan.NA // T, T, plan.NB).sum(axis=(1, 2))
-    assert np.all(work <= brute) and work.sum() < brute.sum()  # CT-Bone skips the air
-    kw = dict(interpolation="linear", skipping=True, bricks=grid, beta=None, importance=None, labels=None,
-              focus_labels=None, dense_fraction=2.0, progress=None)  # never dense: only the active tiles
-    taken = []
-    for ta in range(plan.NA // T):
-        band = plan.band_plan(ta * T, (ta + 1) * T)
-        st = mode.init_state((band.NA, band.NB))
-        stats = {k: 0 for k in _BAND_STATS}
-        _run_slabs(band, vol, mode, st, stats, **kw)
-        taken.append(stats["samples"])
-    np.testing.assert_array_equal(np.asarray(taken, np.float64), work)
-    # two bands by this work take about equal samples (within one row of tiles)
-    (a0, a1), (b0, b1) = _bands(plan, 2, work)
-    assert a1 == b0
-    halves = [work[a0 // T:a1 // T].sum(), work[b0 // T:b1 // T].sum()]
-    assert abs(halves[0] - halves[1]) <= work.max()
-    assert _band_work(plan, build_mode("mip", classifier=None), grid, True) is None  # skips by running maxima
-    assert _band_work(plan, mode, grid, False) is None
-
-
 def test_a_peer_state_lets_a_worker_skip_more_without_changing_the_merged_image(colon, monkeypatch):
     """What a slab-sharing worker gains from the other workers' partial maxima, without forking: a
     peer that already holds the final maxima lets the worker skip more, and max-merging their states

@@ -1617,9 +1617,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             _run_depth_chunks(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
             stats["threads"] = 1
         else:
-            n_bands = processes if processes > 1 else threads * band_split
-            work = _band_work(plan, mode, bricks, skipping) if n_bands > 1 and plan.m_hi > plan.m_lo else None
-            bands = _bands(plan, n_bands, work)
+            bands = _bands(plan, processes if processes > 1 else threads * band_split)
             if len(bands) == 1:
                 _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
             else:
@@ -1899,17 +1897,15 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
 
 
-def _bands(plan, threads: int, work=None):
-    """Row bands of the intermediate image with about equal numbers of samples each (``work``: per
-    row of tiles, the samples expected there; default: every sample of the rays)."""
+def _bands(plan, threads: int):
+    """Row bands of the intermediate image with about equal numbers of samples each."""
     threads = max(1, int(threads))
     T = plan.tile
     nta = plan.NA // T
     if threads == 1 or nta < 2 * threads:
         return [(0, plan.NA)]
-    if work is None:
-        work = np.maximum(plan.me - plan.mf, 0).astype(np.float64).reshape(nta, T, plan.NB).sum(axis=(1, 2))
-    total = float(np.sum(work))
+    work = np.maximum(plan.me - plan.mf, 0).astype(np.float64).reshape(nta, T, plan.NB).sum(axis=(1, 2))
+    total = work.sum()
     if total <= 0:
         return [(0, plan.NA)]
     cum = np.cumsum(work)
@@ -1920,32 +1916,6 @@ def _bands(plan, threads: int, work=None):
         cuts.append(c)
     cuts.append(nta)
     return [(cuts[i] * T, cuts[i + 1] * T) for i in range(threads) if cuts[i + 1] > cuts[i]]
-
-
-def _band_work(plan, mode, bricks, skipping):
-    """Per row of tiles, the samples of the slabs' tiles whose bricks the mode does not skip, or None
-    (no skipping, or skipping by a per-ray running value): what row bands should share out equally.
-
-    Early termination is not known before rendering; skipping is, and it leaves the rows unequal
-    (CT-Bone on the colon phantom: row bands of equal path length took 18.3 M and 14.8 M samples).
-    """
-    S_uvp = _brick_scores_uvp(plan, mode, bricks, skipping)
-    if S_uvp is None or type(mode).skip_measure is not Mode.skip_measure:
-        return None
-
-    def make():
-        B = bricks.brick
-        ms, starts, ends = _slab_ranges(plan, mode, B)
-        cnt = _slab_counts(plan, np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]]))
-        work = np.zeros(plan.NA // plan.tile, np.float64)
-        for si in range(starts.size):
-            m0, m1 = int(ms[starts[si]]), int(ms[ends[si] - 1]) + 1
-            _, _, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = _tile_brick_ranges(plan, m0, m1, mode.needs_prev, B)
-            needs = _range_max(S_uvp[:, :, bp_a:bp_b + 1].max(axis=2), bu_lo, bu_hi, bv_lo, bv_hi) > 0.5
-            work += np.where(needs, cnt[si], 0).sum(axis=1)
-        return work
-
-    return plan.memo(("band_work", id(mode), id(bricks), bool(skipping)), make)
 
 
 def _slab_ranges(plan, mode, brick: int):
