@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from _render_helpers import (blob_volume, constant_classifier, ortho_camera, path_lengths_mm, ramp_classifier)
 from voxel_voyage.core.render import Camera, render, view_camera
@@ -352,3 +354,121 @@ def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw):
     assert np.any(untouched) and np.any(~untouched)
     np.testing.assert_array_equal(acc[untouched], before[untouched])
     assert np.all(np.isfinite(acc)) and np.all((acc[..., 3] >= 0) & (acc[..., 3] <= 1))
+
+
+# ----------------------------------------------------------------------------- the opaque hull
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 300), first=st.integers(0, 299), width=st.integers(0, 299), seed=st.integers(0, 2 ** 31 - 1),
+       hu_min=st.floats(-3000, 1000), span=st.floats(1.0, 5000))
+def test_opaque_bounds_hold_every_value_that_looks_up_an_opaque_entry(n, first, width, seed, hu_min, span):
+    """Every value whose (clamped) table entry has opacity lies within the bounds, including values
+    beyond the table and on the entries' edges; the bounds stay within a tenth of an entry of the hull."""
+    from voxel_voyage.core.render.classify import make_classifier
+
+    rng = np.random.default_rng(seed)
+    first = min(first, n - 1)
+    last = min(first + width, n - 1)
+    alpha = np.zeros(n, np.float32)
+    alpha[first:last + 1] = rng.random(last - first + 1).astype(np.float32) * 0.9
+    alpha[first] = alpha[last] = 0.5
+    alpha[first:last + 1][rng.random(last - first + 1) < 0.3] = 0.0  # holes inside the hull
+    alpha[first] = alpha[last] = 0.5
+    cls = make_classifier(rgb=np.full((n, 3), 0.5, np.float32), alpha_per_mm=alpha, hu_min=hu_min,
+                          hu_max=hu_min + span, size=n)
+    lo, hi = cls.opaque_bounds()
+    step = span / (n - 1)
+    edges = hu_min + (np.arange(-2, n + 2) - 0.5) * step
+    v = np.concatenate([rng.uniform(hu_min - span, hu_min + 2 * span, 4000), edges,
+                        np.nextafter(edges, -np.inf), np.nextafter(edges, np.inf)]).astype(np.float32)
+    idx = cls.index(v)
+    opaque = alpha[idx] > 0
+    assert np.all(v[opaque] >= lo) and np.all(v[opaque] <= hi)
+    assert (lo == -np.inf) == (first == 0) and (hi == np.inf) == (last == n - 1)
+    if first > 0:
+        assert abs(float(lo) - (hu_min + (first - 0.5) * step)) <= 0.1 * step + 1e-4 * max(1.0, abs(float(lo)))
+    if last < n - 1:
+        assert abs(float(hi) - (hu_min + (last + 0.5) * step)) <= 0.1 * step + 1e-4 * max(1.0, abs(float(hi)))
+    clear = make_classifier(rgb=np.zeros((n, 3), np.float32), alpha_per_mm=np.zeros(n, np.float32), hu_min=hu_min,
+                            hu_max=hu_min + span, size=n)
+    assert clear.opaque_bounds() is None
+
+
+class _Valid:
+    """A sample context with only a validity mask (post-classified compositing without gradients)."""
+
+    prev = None
+    prev_valid = None
+    labels = None
+
+    def __init__(self, valid):
+        self.valid = valid
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "row block of an image", "transposed view"])
+@pytest.mark.parametrize("tf", ["ramp", "window", "opaque everywhere", "clear", "mostly opaque"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_unshaded_compositing_takes_only_the_opaque_hull_exactly(layout, tf, masked):
+    """Post-classified compositing gathers the samples inside the table's opaque hull where they are
+    few: the state must be bit for bit what classifying, weighting and summing every sample gives,
+    for values and states that are blocks of larger planes too, and the clear samples leave their
+    pixels alone."""
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.modes import _scale_channels
+
+    rng = np.random.default_rng(5)
+    if tf == "ramp":
+        cls = ramp_classifier(-200, 600, 0.6)
+    elif tf == "mostly opaque":
+        cls = ramp_classifier(-1400, -1300, 0.6)
+    elif tf == "opaque everywhere":
+        cls = constant_classifier(0.3)
+    else:
+        cls = ramp_classifier(-200, 600, 0.6)
+        a = cls.alpha_per_mm.copy()
+        if tf == "window":
+            a[3000:] = 0.0  # clear again above about 2000 HU
+        else:
+            a[:] = 0.0
+        from voxel_voyage.core.render.classify import make_classifier
+
+        cls = make_classifier(rgb=cls.rgb, alpha_per_mm=a, hu_min=cls.hu_min, hu_max=cls.hu_max, size=cls.size)
+    mode = build_mode("dvr", classifier=cls, shading=None, gradient_modulation=False)
+    assert not mode.needs_gradient
+    h, w = 23, 17
+    base = np.zeros((40, 30, 4), np.float32)
+    base[..., 3] = rng.random((40, 30)).astype(np.float32) * 0.9
+    base[..., :3] = base[..., 3:] * rng.random((40, 30, 3)).astype(np.float32)
+    plane = rng.uniform(-1500, 3500, (40, 30)).astype(np.float32)  # outside the table on both sides too
+    plane[:9] = -1000.0  # clear rows
+    plane[rng.random((40, 30)) < 0.5] = -1000.0  # and clear samples in between
+    if layout == "contiguous":
+        acc = base[:h].reshape(-1, 4)[:h * w].reshape(h, w, 4)
+        v = plane.reshape(-1)[:h * w].reshape(h, w)
+    elif layout == "row block of an image":
+        acc = base[5:5 + h, 3:3 + w]
+        v = plane[5:5 + h, 3:3 + w]
+    else:
+        acc = np.swapaxes(base[3:3 + w, 5:5 + h], 0, 1)
+        v = plane[3:3 + w, 5:5 + h].T
+    valid = rng.random((h, w)) > 0.2 if masked else None
+    length = np.float32(0.7)
+    before = np.array(acc)
+    ref = np.array(acc)
+    s = mode._classify_post(v, length)
+    wgt = np.subtract(np.float32(1.0), ref[..., 3])
+    if valid is not None:
+        wgt *= valid
+    _scale_channels(s, wgt)
+    ref += s
+    mode.sample({"rgba": acc}, v, length, _Valid(valid))
+    np.testing.assert_array_equal(acc, ref)
+    clear = cls.alpha_at(float(length)).take(mode._post_index(v), mode="clip") <= 0
+    if valid is not None:
+        clear |= ~valid
+    np.testing.assert_array_equal(acc[clear], before[clear])
+    assert np.all(np.isfinite(acc)) and np.all((acc[..., 3] >= 0) & (acc[..., 3] <= 1))
+    cand = mode._opaque_candidates(v, _Valid(valid))
+    if tf in ("opaque everywhere", "mostly opaque"):
+        assert cand is None  # every sample is looked up in place
+    else:
+        assert cand is not None and cand.size < v.size

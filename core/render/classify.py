@@ -210,6 +210,25 @@ class Classifier:
         step = (self.hu_max - self.hu_min) / (self.size - 1)
         return self.hu_min + (nz[0] - 0.5) * step, self.hu_min + (nz[-1] + 0.5) * step
 
+    def opaque_bounds(self) -> tuple[np.float32, np.float32] | None:
+        """``(lo, hi)``, float32 values such that every value whose entry has opacity > 0 lies in
+        ``[lo, hi]`` (None: no entry has any): the hull of the opaque entries, widened by 0.01 of an
+        entry (far beyond float32 rounding of ``value * scale + offset``), infinite on a side where the
+        table's end entry is opaque (values beyond the table take it)."""
+        hit = self._cache.get("opaque_bounds", False)
+        if hit is not False:
+            return hit
+        nz = np.flatnonzero(self.alpha_per_mm > 0)
+        hit = None
+        if nz.size:
+            margin = 0.01 + 1e-5 * self.size  # entries; float32 rounding of the index is ~1e-7 * size
+            lo = -np.inf if nz[0] == 0 else (float(nz[0]) - margin - self.offset) / self.scale
+            hi = np.inf if nz[-1] == self.size - 1 else (float(nz[-1]) + 1.0 + margin - self.offset) / self.scale
+            hit = (np.float32(np.nextafter(np.float32(lo), np.float32(-np.inf))) if np.isfinite(lo) else np.float32(lo),
+                   np.float32(np.nextafter(np.float32(hi), np.float32(np.inf))) if np.isfinite(hi) else np.float32(hi))
+        self._cache["opaque_bounds"] = hit
+        return hit
+
     def gradient_factor_lut(self, max_grad: float, size: int = 1024):
         """(scale, table) so that ``table[min(int(g * scale), size-1)]`` approximates the gradient factor."""
         if self.gradient_factor is None:

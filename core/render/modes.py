@@ -157,6 +157,15 @@ def _take_rows(flat, sel):
     return flat[sel]
 
 
+def _block_index(sel, w: int, step: int):
+    """Positions in the memory of a 2D block ``w`` items wide at a row stride of ``step`` items of its
+    items ``sel`` (flat C-order numbers within the block)."""
+    idx = sel // w
+    idx *= step - w
+    idx += sel
+    return idx
+
+
 def _pixel_rows(acc, sel):
     """(rows, index): a (m, 4) view of the memory of ``acc`` (..., 4) and the rows of its pixels ``sel``
     (flat C-order pixel numbers), for :func:`_take_rows` / :func:`_put_rows`; None where ``acc`` is
@@ -171,10 +180,25 @@ def _pixel_rows(acc, sel):
     if step < w:
         return None
     rows = as_strided(acc, shape=((h - 1) * step + w, 4), strides=(16, 4))
-    idx = sel // w
-    idx *= step - w
-    idx += sel
-    return rows, idx
+    return rows, _block_index(sel, w, step)
+
+
+def _values_at(x, sel):
+    """``x.reshape(-1)[sel]``, without copying ``x`` where it is a 2D block of a larger C-order plane."""
+    if x.flags.c_contiguous:
+        return x.reshape(-1).take(sel)
+    if x.ndim == 2 and x.shape[0] > 0 and x.shape[1] > 0 and x.strides[1] == x.itemsize \
+            and x.strides[0] % x.itemsize == 0 and x.strides[0] // x.itemsize >= x.shape[1]:
+        h, w = x.shape
+        step = x.strides[0] // x.itemsize
+        flat = as_strided(x, shape=((h - 1) * step + w,), strides=(x.itemsize,))
+        return flat.take(_block_index(sel, w, step))
+    return x.reshape(-1).take(sel)
+
+
+def _lut_rows(lut, idx):
+    """``lut.take(idx, axis=0, mode="clip")`` for a C-contiguous (n, 4) float32 table, as 16-byte items."""
+    return lut.view(_ROW16).reshape(-1).take(idx, mode="clip").view(np.float32).reshape(-1, 4)
 
 
 def _composite_rows(acc, sel, rows) -> None:
@@ -432,6 +456,12 @@ class MinIP(MIP):
         return -st["acc"]
 
 
+#: composite only the samples inside the transfer function's opaque hull while at most this share of
+#: a plane's samples lie there (gathering them costs more than the clear ones beyond; measured per
+#: sample: 0.55x the time of the whole plane at 24 %, 0.7x at 36 %, about 1.0x at 60 %)
+OPAQUE_GATHER_MAX_SHARE = 0.5
+
+
 class Composite(Mode):
     """Emission-absorption compositing, front to back, with opacity correction.
 
@@ -668,6 +698,14 @@ class Composite(Mode):
             self._sample_opaque_only(st["rgba"], v, length, ctx)
             return
         else:
+            if np.isscalar(length):
+                cand = self._opaque_candidates(v, ctx)
+                if cand is not None:
+                    # only the samples that may have opacity: the others add premultiplied zeros
+                    if cand.size:
+                        rows = _lut_rows(self.cls.rgba_at(length), self._post_index(_values_at(v, cand)))
+                        _composite_rows(st["rgba"], cand, rows)
+                    return
             s = self._classify_post(v, length)
         acc = st["rgba"]
         # transmittance so far, zero for invalid samples (the mask is folded in once per ray, not per channel)
@@ -684,16 +722,49 @@ class Composite(Mode):
         opacity > 0 are looked up, shaded and composited (the others add premultiplied zeros), so
         the colour rows, weights and sums cost nothing where the transfer function is clear."""
         cls = self.cls
-        idx = self._post_index(v)
-        ok = cls.alpha_at(length).take(idx, mode="clip") > 0
-        if ctx.valid is not None:
-            ok &= np.asarray(ctx.valid, dtype=bool)
-        sel = np.flatnonzero(ok)
+        cand = self._opaque_candidates(v, ctx)
+        if cand is None:
+            idx = self._post_index(v)
+            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+            if ctx.valid is not None:
+                ok &= np.asarray(ctx.valid, dtype=bool)
+            sel = np.flatnonzero(ok)
+            idx = idx.reshape(-1).take(sel)
+        else:
+            idx = self._post_index(_values_at(v, cand))
+            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+            sel = cand[ok]
+            idx = idx[ok]
         if sel.size == 0:
             return
-        sub = cls.rgba_at(length).take(idx.reshape(-1).take(sel), axis=0, mode="clip")
+        sub = _lut_rows(cls.rgba_at(length), idx)
         self._shade_rows(sub, sel, ctx)
         _composite_rows(acc, sel, sub)
+
+    def _opaque_candidates(self, v, ctx):
+        """Flat indices (C order of ``v``) of the valid samples whose values lie within the table's
+        opaque hull (:meth:`Classifier.opaque_bounds`), or None where that leaves more than
+        :data:`OPAQUE_GATHER_MAX_SHARE` of them (looking up every sample in place costs less then)
+        or the hull covers every value."""
+        bounds = self.cls.opaque_bounds()
+        if bounds is None:
+            m = np.zeros(v.shape, bool)
+        else:
+            lo, hi = bounds
+            if lo == -np.inf and hi == np.inf:
+                return None
+            if lo == -np.inf:
+                m = np.logical_not(v > hi)  # NaN takes the first entry, which is opaque here
+            elif hi == np.inf:
+                m = v >= lo
+            else:
+                m = v >= lo
+                m &= v <= hi
+        if ctx.valid is not None:
+            m &= np.asarray(ctx.valid, dtype=bool)
+        if np.count_nonzero(m) > OPAQUE_GATHER_MAX_SHARE * m.size:
+            return None
+        return np.flatnonzero(m)
 
     def _gradient_effects(self, s, v, length, ctx):
         """Gradient modulation, contour weighting and post-shading of the valid samples with opacity > 0.
