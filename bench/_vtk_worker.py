@@ -9,7 +9,13 @@ Job keys: volume_npy, spacing_mm, origin_mm, blend ("mip", "minip",
 camera {position_mm, look_at_mm, up, parallel_scale_mm}, scalar_opacity
 [[v, a], ...], color [[v, r, g, b], ...], gradient_opacity [[g, f], ...] or
 null, shade (bool), ambient, diffuse, specular, specular_power, repeats,
-out_npy.
+out_npy, interleaved (optional).
+
+With ``interleaved`` true the job is one JSON line, and after the first render
+the worker prints ``{"ready": ...}`` and then renders once for every line
+``render`` it reads (printing that render's seconds), until ``done``: the bench
+then alternates single renders of ours and VTK's, so that both see the same
+moments of a machine whose speed drifts.
 """
 
 from __future__ import annotations
@@ -22,7 +28,9 @@ import numpy as np
 
 
 def main() -> int:
-    job = json.loads(sys.stdin.read())
+    first_line = sys.stdin.readline()
+    job = json.loads(first_line if first_line.strip().startswith("{") and first_line.strip().endswith("}")
+                     else first_line + sys.stdin.read())
     import vtk
     from vtk.util import numpy_support
 
@@ -106,13 +114,28 @@ def main() -> int:
     first_cpu = time.process_time() - c0
     times = []
     cpus = []
-    for _ in range(int(job.get("repeats", 3))):
+
+    def render_once():
         volume.Modified()
         t0 = time.perf_counter()
         c0 = time.process_time()
         rw.Render()
         times.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
+
+    if job.get("interleaved"):
+        print(json.dumps({"ready": True, "first_seconds": first}), flush=True)
+        for line in sys.stdin:
+            cmd = line.strip()
+            if cmd == "done":
+                break
+            if cmd != "render":
+                raise SystemExit(f"unknown command {cmd!r}")
+            render_once()
+            print(json.dumps({"seconds": times[-1], "cpu_seconds": cpus[-1]}), flush=True)
+    else:
+        for _ in range(int(job.get("repeats", 3))):
+            render_once()
     w2i = vtk.vtkWindowToImageFilter()
     w2i.SetInput(rw)
     w2i.ReadFrontBufferOff()

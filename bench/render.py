@@ -26,8 +26,10 @@ plots ``docs/img/render_*.png``:
    early termination and skipping.
 3. The same speed rows on the real chest CT.
 
-The machine is shared: every timing is the best of ``--repeats`` runs,
-taken alternately for ours and VTK's.
+The machine is shared and its speed drifts within seconds: against VTK, ours and VTK's renders
+alternate one by one (at least 5 pairs, VTK's worker kept running between them), the ratio is
+best against best, and ``ratio_pairs_median`` / ``ratio_pairs_range`` give ours / VTK's over the
+adjacent pairs; other timings are the best of ``--repeats`` runs.
 """
 
 from __future__ import annotations
@@ -99,7 +101,15 @@ def vtk_available() -> bool:
 
 
 def vtk_render(vol: Volume, cam, *, blend: str, tf, shade: bool, step_mm: float, repeats: int,
-               threads: int = 2) -> dict:
+               threads: int = 2, interleave=None) -> dict:
+    """VTK's first render and ``repeats`` more, in a worker process.
+
+    ``interleave``: a function rendering ours once and returning ``(seconds, cpu_seconds)``; it is
+    then called ``repeats`` times between VTK's single renders (ours first in every other pair), and
+    the result also holds ``ours_seconds``, ``ours_cpu_seconds`` and ``pair_ratios`` (ours / VTK per
+    pair): the machine's speed drifts by up to 1.5x within minutes, and renders next to each other
+    see the same drift.
+    """
     npy = vol.metadata["path"]
     with tempfile.TemporaryDirectory(prefix="vvbench-") as tmp:
         out = Path(tmp) / "img.npy"
@@ -113,18 +123,63 @@ def vtk_render(vol: Volume, cam, *, blend: str, tf, shade: bool, step_mm: float,
                "diffuse": tf.shading.diffuse, "specular": tf.shading.specular,
                "specular_power": tf.shading.specular_power, "repeats": repeats, "out_npy": str(out)}
         t0 = time.perf_counter()
-        r = subprocess.run([str(BENCH_PY), str(REPO / "bench" / "_vtk_worker.py")], input=json.dumps(job),
-                           capture_output=True, text=True)
-        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
-        if r.returncode != 0 or not lines:
-            raise RuntimeError(f"VTK worker failed: {r.stderr[-1500:]}")
-        res = json.loads(lines[-1])
+        if interleave is None:
+            r = subprocess.run([str(BENCH_PY), str(REPO / "bench" / "_vtk_worker.py")], input=json.dumps(job),
+                               capture_output=True, text=True)
+            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+            if r.returncode != 0 or not lines:
+                raise RuntimeError(f"VTK worker failed: {r.stderr[-1500:]}")
+            res = json.loads(lines[-1])
+        else:
+            res = _vtk_interleaved(job, interleave, repeats)
         res["image"] = np.load(out)
         res["wall_total"] = time.perf_counter() - t0
         res["best_seconds"] = min(res["all_seconds"]) if res["all_seconds"] else res["seconds"]
         if res.get("all_cpu_seconds"):
             res["best_cpu_seconds"] = res["all_cpu_seconds"][int(np.argmin(res["all_seconds"]))]
         return res
+
+
+def _vtk_interleaved(job: dict, ours, pairs: int) -> dict:
+    """Run the VTK worker in its interleaved protocol (see bench/_vtk_worker.py) against ``ours``."""
+    job = dict(job, interleaved=True)
+    with tempfile.TemporaryFile(mode="w+") as err:
+        proc = subprocess.Popen([str(BENCH_PY), str(REPO / "bench" / "_vtk_worker.py")], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
+
+        def reply() -> dict:
+            for line in proc.stdout:
+                if line.startswith("{"):
+                    return json.loads(line)
+            proc.wait()
+            err.seek(0)
+            raise RuntimeError(f"VTK worker failed (exit {proc.returncode}): {err.read()[-1500:]}")
+
+        try:
+            proc.stdin.write(json.dumps(job) + "\n")
+            reply()  # ready: its first render is done
+            ours_s, ours_cpu, vtk_s = [], [], []
+            for i in range(int(pairs)):
+                if i % 2 == 0:
+                    t, c = ours()
+                proc.stdin.write("render\n")
+                vtk_s.append(reply()["seconds"])
+                if i % 2 == 1:
+                    t, c = ours()
+                ours_s.append(t)
+                ours_cpu.append(c)
+            proc.stdin.write("done\n")
+            proc.stdin.close()
+            res = reply()
+            if proc.wait() != 0:
+                raise RuntimeError(f"VTK worker exited with {proc.returncode}")
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    res.update(ours_seconds=ours_s, ours_cpu_seconds=ours_cpu,
+               pair_ratios=[a / b for a, b in zip(ours_s, vtk_s)])
+    return res
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -212,14 +267,26 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
     for name, kw, blend, tfname, shade, target in cases:
         cam = cam_ap if name.startswith("AP") else cam_obl
         tf = load_preset(tfname)
-        res, t, c = best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), repeats)
+
+        def ours_once():
+            return best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), 1)
+
+        # a first render of the view (its plan, slab tile counts and warp made afresh), like VTK's first
+        clear_view_cache()
+        res, t_first, _ = ours_once()
+        v = None
+        if use_vtk:
+            # ours and VTK's renders alternate, one each, so that both see the same moments of the machine
+            v = vtk_render(vol, cam, blend=blend, tf=tf, shade=shade, step_mm=kw["step_mm"], repeats=max(repeats, 5),
+                           interleave=lambda: ours_once()[1:])
+            best = int(np.argmin(v["ours_seconds"]))
+            t, c = v["ours_seconds"][best], v["ours_cpu_seconds"][best]
+        else:
+            res, t, c = best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), repeats)
         row = {"volume": label, "case": name, "ours_s": f"{t:.3f}", "ours_cpu_s": f"{c:.3f}", "threads": threads,
                "processes": res.stats.get("processes", 1),
                "samples": res.stats["samples"], "samples_skipped": res.stats["samples_skipped"],
                "rays_terminated_early": res.stats["rays_terminated_early"]}
-        # a first render of the view (its plan, slab tile counts and warp made afresh), like VTK's first
-        clear_view_cache()
-        _, t_first, _ = best_of(lambda: render(vol, camera=cam, threads=threads, processes=processes, **kw), 1)
         row["ours_first_s"] = f"{t_first:.3f}"
         if compare_one_process and res.stats.get("processes", 1) > 1:
             # the same render in one process, in the same run: what the forked bands buy on this machine
@@ -231,7 +298,6 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
                                    repeats)
             row[f"ours_{compare_threads}_threads_s"] = f"{t_more:.3f}"
         if use_vtk:
-            v = vtk_render(vol, cam, blend=blend, tf=tf, shade=shade, step_mm=kw["step_mm"], repeats=repeats)
             vt = v["best_seconds"]
             ours_rgb = display_rgb(res, tf)
             vtk_rgb = v["image"].astype(np.float32) / 255.0
@@ -240,6 +306,8 @@ def targets(vol: Volume, *, size: int, repeats: int, use_vtk: bool, label: str, 
                         "ref_cpu_s": "" if vc is None else f"{vc:.3f}",
                         "cpu_ratio": "" if not vc else f"{c / vc:.2f}",
                         "ref_first_s": f"{v['first_seconds']:.3f}", "ratio": f"{t / vt:.2f}",
+                        "ratio_pairs_median": f"{float(np.median(v['pair_ratios'])):.2f}",
+                        "ratio_pairs_range": f"{min(v['pair_ratios']):.2f}-{max(v['pair_ratios']):.2f}",
                         "image_rms_vs_vtk": f"{rms(ours_rgb, vtk_rgb):.4f}",
                         "image_mean_abs_vs_vtk": f"{float(np.mean(np.abs(ours_rgb - vtk_rgb))):.4f}"})
             if vtk_one_thread:
@@ -492,7 +560,7 @@ def main(argv=None) -> int:
     os.replace(tmp, jpath)
     cols = ["volume", "case", "processes", "ours_s", "ours_cpu_s", "ours_first_s", "ours_1_process_s",
             f"ours_{args.compare_threads}_threads_s", "reference", "ref_s", "ref_cpu_s", "ref_first_s", "ratio",
-            "ref_1_thread_s", "ratio_vs_1_thread",
+            "ratio_pairs_median", "ratio_pairs_range", "ref_1_thread_s", "ratio_vs_1_thread",
             "cpu_ratio", "target", "met",
             "image_rms_vs_vtk", "samples", "samples_brute_force", "reduction", "max_pixel_change"]
     print("\n## Targets\n")
