@@ -312,15 +312,24 @@ class _FixedGradients:
 @pytest.mark.parametrize("layout", ["contiguous", "row block of an image", "transposed view"])
 @pytest.mark.parametrize("kw", [dict(shading="post"), dict(shading="post", gradient_modulation=True),
                                 dict(shading=None, gradient_modulation=True)])
-def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw):
+@pytest.mark.parametrize("holes", [False, True])
+@pytest.mark.parametrize("few_in_hull", [False, True])
+def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw, holes, few_in_hull):
     """Shaded samples are looked up and composited only where they have opacity: the state must be
     bit for bit what full-plane classification, shading, weighting and summing give, whatever the
     layout of the state view, and the clear or invalid samples must leave their pixels alone."""
     from voxel_voyage.core.render.api import build_mode
     from voxel_voyage.core.render.modes import _scale_channels
 
+    from voxel_voyage.core.render.classify import make_classifier
+
     rng = np.random.default_rng(3)
     cls = ramp_classifier(-200, 600, 0.6, shading={"enabled": True})
+    if holes:  # clear entries inside the opaque hull: candidates that are clear must add nothing
+        a = cls.alpha_per_mm.copy()
+        a[1500:3500:7] = 0.0
+        cls = make_classifier(rgb=cls.rgb, alpha_per_mm=a, hu_min=cls.hu_min, hu_max=cls.hu_max, size=cls.size,
+                              shading={"enabled": True})
     mode = build_mode("dvr", classifier=cls, **kw)
     assert mode.needs_gradient
     h, w = 23, 17
@@ -335,6 +344,10 @@ def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw):
         acc = np.swapaxes(base[3:3 + w, 5:5 + h], 0, 1)
     v = rng.uniform(-1500, 3500, (h, w)).astype(np.float32)  # outside the table on both sides too
     v[:4] = -1000.0  # clear
+    if few_in_hull:  # at most half the samples within the opaque hull: they are gathered
+        v[rng.random((h, w)) < 0.5] = -1000.0
+    else:  # most of them: the whole plane is looked up
+        v[4:] = np.abs(v[4:])
     grads = rng.normal(size=(3, h * w)).astype(np.float32)
     grads[:, ::7] = 0.0  # zero gradients
     valid = rng.random((h, w)) > 0.2
@@ -354,6 +367,7 @@ def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw):
     assert np.any(untouched) and np.any(~untouched)
     np.testing.assert_array_equal(acc[untouched], before[untouched])
     assert np.all(np.isfinite(acc)) and np.all((acc[..., 3] >= 0) & (acc[..., 3] <= 1))
+    assert (mode._opaque_candidates(v, ctx) is not None) is few_in_hull
 
 
 # ----------------------------------------------------------------------------- the opaque hull
