@@ -212,20 +212,19 @@ class Classifier:
 
     def opaque_bounds(self) -> tuple[np.float32, np.float32] | None:
         """``(lo, hi)``, float32 values such that every value whose entry has opacity > 0 lies in
-        ``[lo, hi]`` (None: no entry has any): the hull of the opaque entries, widened by 0.01 of an
-        entry (far beyond float32 rounding of ``value * scale + offset``), infinite on a side where the
-        table's end entry is opaque (values beyond the table take it)."""
+        ``[lo, hi]`` (None: no entry has any): :meth:`nonzero_range` widened by 0.01 of an entry (far
+        beyond float32 rounding of ``value * scale + offset``), infinite on a side where the table's
+        end entry is opaque (values beyond the table take it)."""
         hit = self._cache.get("opaque_bounds", False)
         if hit is not False:
             return hit
-        nz = np.flatnonzero(self.alpha_per_mm > 0)
+        hull = self.nonzero_range()
         hit = None
-        if nz.size:
-            margin = 0.01 + 1e-5 * self.size  # entries; float32 rounding of the index is ~1e-7 * size
-            lo = -np.inf if nz[0] == 0 else (float(nz[0]) - margin - self.offset) / self.scale
-            hi = np.inf if nz[-1] == self.size - 1 else (float(nz[-1]) + 1.0 + margin - self.offset) / self.scale
-            hit = (np.float32(np.nextafter(np.float32(lo), np.float32(-np.inf))) if np.isfinite(lo) else np.float32(lo),
-                   np.float32(np.nextafter(np.float32(hi), np.float32(np.inf))) if np.isfinite(hi) else np.float32(hi))
+        if hull is not None:
+            margin = (0.01 + 1e-5 * self.size) * (self.hu_max - self.hu_min) / (self.size - 1)
+            lo = -np.inf if self.alpha_per_mm[0] > 0 else hull[0] - margin
+            hi = np.inf if self.alpha_per_mm[-1] > 0 else hull[1] + margin
+            hit = (np.nextafter(np.float32(lo), np.float32(-np.inf)), np.nextafter(np.float32(hi), np.float32(np.inf)))
         self._cache["opaque_bounds"] = hit
         return hit
 
