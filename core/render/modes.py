@@ -150,11 +150,12 @@ def _put_rows(flat, sel, rows):
         flat[sel] = rows
 
 
-def _take_rows(flat, sel):
-    """``flat[sel]`` for (n, 4) float32 rows, as 16-byte items when ``flat`` is C-contiguous."""
+def _take_rows(flat, sel, mode: str = "raise"):
+    """``flat.take(sel, axis=0, mode=mode)`` for (n, 4) float32 rows, as 16-byte items when ``flat`` is
+    C-contiguous."""
     if flat.dtype == np.float32 and flat.ndim == 2 and flat.shape[1] == 4 and flat.flags.c_contiguous:
-        return flat.view(_ROW16).reshape(-1).take(sel).view(np.float32).reshape(-1, 4)
-    return flat[sel]
+        return flat.view(_ROW16).reshape(-1).take(sel, mode=mode).view(np.float32).reshape(-1, 4)
+    return flat.take(sel, axis=0, mode=mode)
 
 
 def _block_index(sel, w: int, step: int):
@@ -194,11 +195,6 @@ def _values_at(x, sel):
         flat = as_strided(x, shape=((h - 1) * step + w,), strides=(x.itemsize,))
         return flat.take(_block_index(sel, w, step))
     return x.reshape(-1).take(sel)
-
-
-def _lut_rows(lut, idx):
-    """``lut.take(idx, axis=0, mode="clip")`` for a C-contiguous (n, 4) float32 table, as 16-byte items."""
-    return lut.view(_ROW16).reshape(-1).take(idx, mode="clip").view(np.float32).reshape(-1, 4)
 
 
 def _composite_rows(acc, sel, rows) -> None:
@@ -703,7 +699,7 @@ class Composite(Mode):
                 if cand is not None:
                     # only the samples that may have opacity: the others add premultiplied zeros
                     if cand.size:
-                        rows = _lut_rows(self.cls.rgba_at(length), self._post_index(_values_at(v, cand)))
+                        rows = _take_rows(self.cls.rgba_at(length), self._post_index(_values_at(v, cand)), "clip")
                         _composite_rows(st["rgba"], cand, rows)
                     return
             s = self._classify_post(v, length)
@@ -737,7 +733,7 @@ class Composite(Mode):
             idx = idx[ok]
         if sel.size == 0:
             return
-        sub = _lut_rows(cls.rgba_at(length), idx)
+        sub = _take_rows(cls.rgba_at(length), idx, "clip")
         self._shade_rows(sub, sel, ctx)
         _composite_rows(acc, sel, sub)
 
