@@ -129,7 +129,7 @@ class VOXELVOYAGE_OT_colon_load_phantom(bpy.types.Operator):
             s.polyps_json = json.dumps({"centers_mm": np.asarray(truth.polyp_centers_mm).tolist(),
                                         "radii_mm": np.asarray(truth.polyp_radii_mm).tolist()})
             s.has_seed = False
-            rebuild(context, obj=obj)
+            rebuild(context, obj=obj, op=self)
         except ERRORS as exc:
             return _fail(self, exc)
         self.report({"INFO"}, f"colon phantom {vol.shape[0]}x{vol.shape[1]}x{vol.shape[2]}, "

@@ -107,6 +107,9 @@ def _render(args) -> int:
                                     quality=args.quality, samples=args.samples, size=args.size,
                                     lighting=lighting, level=args.level, width=args.width, iso_hu=args.iso,
                                     **view)
+        if frame == frames[0]:
+            for text in built.get("warnings", ()):
+                print(f"voxelvoyage blender-render: warning: {args.input}: {text}", file=sys.stderr)
         scene = context.scene
         path = _frame_path(out, frame)
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -124,6 +127,7 @@ def _render(args) -> int:
         written.append(path)
         report["frames"].append({"frame": frame, "path": path, "seconds": round(time.perf_counter() - tf0, 3),
                                  "mode": built["plan"].mode, "shader": built["plan"].shader,
+                                 "warnings": list(built.get("warnings", ())),
                                  "settings": {k: v for k, v in built["settings"].items()
                                               if isinstance(v, (int, float, str, bool))}})
     if args.save_blend:

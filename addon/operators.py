@@ -40,18 +40,25 @@ def _has_volume(context) -> bool:
     return context.scene is not None and volume_object.find_volume_object(context) is not None
 
 
-def rebuild(context, *, obj=None) -> dict:
-    """Apply the scene settings (preset, window, mode, engine, quality, view...) to the volume object."""
+def rebuild(context, *, obj=None, op=None) -> dict:
+    """Apply the scene settings (preset, window, mode, engine, quality, view...) to the volume object.
+
+    ``op``: the operator that reports the build's warnings (a CT preset on values that are not HU...).
+    """
     s = _settings(context)
     obj = obj or volume_object.find_volume_object(context)
     if obj is None:
         raise VoxelVoyageError("no Voxel Voyage volume in the scene; import a study first")
     level = s.window_level_hu if s.use_window else None
     width = s.window_width_hu if s.use_window else None
-    return pipeline.apply_mode(
+    built = pipeline.apply_mode(
         context, obj, preset=s.preset, mode=s.render_mode, engine=s.engine, quality=s.quality,
         samples=s.samples or None, view=s.view, size=s.size_px, lighting=s.lighting_flag(), level=level,
         width=width, iso_hu=None if s.iso_auto else s.iso_hu, use_clip=s.use_clip)
+    if op is not None:
+        for text in built.get("warnings", ()):
+            op.report({"WARNING"}, text)
+    return built
 
 
 class _VolumeOperator:
@@ -180,7 +187,7 @@ class VOXELVOYAGE_OT_import_volume(bpy.types.Operator):
                 s.preset = "CT-Bone"
             elif vol.modality.upper() == "MR":
                 s.preset = "MR-Default"
-            rebuild(context, obj=obj)
+            rebuild(context, obj=obj, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         finally:
@@ -216,7 +223,7 @@ class VOXELVOYAGE_OT_apply_preset(_VolumeOperator, bpy.types.Operator):
                 s.render_mode = tf.default_mode
             if tf.default_window is not None:
                 s.window_level_hu, s.window_width_hu = tf.default_window
-            rebuild(context)
+            rebuild(context, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         self.report({"INFO"}, f"preset {s.preset} applied ({s.render_mode})")
@@ -254,7 +261,7 @@ class VOXELVOYAGE_OT_window_level(_VolumeOperator, bpy.types.Operator):
             else:
                 s.use_window = True
                 s.window_level_hu, s.window_width_hu = self.level, self.width
-            rebuild(context)
+            rebuild(context, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         return {"FINISHED"}
@@ -282,7 +289,7 @@ class VOXELVOYAGE_OT_render_mode(_VolumeOperator, bpy.types.Operator):
         if self.engine != "KEEP":
             s.engine = self.engine
         try:
-            built = rebuild(context)
+            built = rebuild(context, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         self.report({"INFO"}, f"{self.mode}: {built['plan'].shader} on {built['settings']['engine']}")
@@ -309,7 +316,7 @@ class VOXELVOYAGE_OT_quality(_VolumeOperator, bpy.types.Operator):
         s = _settings(context)
         s.quality, s.samples = self.quality, self.samples
         try:
-            built = rebuild(context)
+            built = rebuild(context, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         self.report({"INFO"}, f"quality {self.quality}: {built['settings'].get('samples')} samples")
@@ -340,7 +347,7 @@ class VOXELVOYAGE_OT_clip_box(_VolumeOperator, bpy.types.Operator):
             else:
                 pipeline.fit_clip_box(context, obj, fraction=self.fraction)
                 _settings(context).use_clip = True
-            rebuild(context, obj=obj)
+            rebuild(context, obj=obj, op=self)
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         return {"FINISHED"}
@@ -377,6 +384,8 @@ class VOXELVOYAGE_OT_render_preview(_VolumeOperator, bpy.types.Operator):
         except Exception as exc:  # noqa: BLE001 - the operator boundary: one reported line, never a traceback
             return _report_error(self, exc)
         _settings(context).preview_image = img
+        for text in previews.image_warnings(img):
+            self.report({"WARNING"}, text)
         self.report({"INFO"}, f"preview {img.name} ({img.size[0]}x{img.size[1]})")
         return {"FINISHED"}
 
@@ -419,6 +428,8 @@ class VOXELVOYAGE_OT_render_preview(_VolumeOperator, bpy.types.Operator):
         _settings(context).preview_image = img
         for area in context.screen.areas if context.screen else ():
             area.tag_redraw()
+        for text in previews.image_warnings(img):
+            self.report({"WARNING"}, text)
         self.report({"INFO"}, f"preview {img.name} in {job.seconds:.1f} s")
         return {"FINISHED"}
 

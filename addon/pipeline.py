@@ -11,6 +11,7 @@ import bpy
 import numpy as np
 
 from ..core.errors import ValidationError
+from ..core.render.api import value_warnings
 from ..core.render.modes import MU_WATER_PER_MM
 from ..core.transfer import TransferFunction1D, load_preset
 from ..core.vdb import GRID_GRADIENT
@@ -99,7 +100,9 @@ def apply_mode(context, obj, *, preset: str | TransferFunction1D = "CT-Bone", mo
     scene.render.dither_intensity = 0.0
     dmap = volume_object.density_map_of(rec)
     clip = bpy.data.objects.get(CLIP_BOX) if use_clip else None
-    built = {"plan": plan, "tf": tf, "camera": cam, "camera_object": cam_obj}
+    built = {"plan": plan, "tf": tf, "camera": cam, "camera_object": cam_obj,
+             "warnings": value_warnings(volume, tf=None if mode in ("mip", "minip") else tf, mode=mode,
+                                        vmin=float(rec["value_min"]), vmax=float(rec["value_max"]))}
 
     from . import previews
 

@@ -35,6 +35,8 @@ CLASSES = ()
 
 PLANE = "VV Image Plane"
 PREVIEW_IMAGE = "VV Preview"
+#: image property with the warnings of the core render that made it, one per line
+WARNINGS_PROP = "voxel_voyage_warnings"
 
 
 def linear_to_srgb(c) -> np.ndarray:
@@ -112,7 +114,13 @@ def render_core_image(volume, *, camera, mode: str, tf=None, level=None, width=N
     u8 = display_pixels(result, window=_window_for(mode, tf, level, width))
     img = image_from_pixels(name or f"VV {mode.upper()}", u8)
     img["voxel_voyage_mode"] = mode
+    img[WARNINGS_PROP] = "\n".join(result.warnings)
     return img
+
+
+def image_warnings(img) -> list:
+    """The warnings of the core render that made ``img`` (a CT preset on values that are not HU, ...)."""
+    return [line for line in str(img.get(WARNINGS_PROP, "")).splitlines() if line]
 
 
 # --------------------------------------------------------------------------- image plane
@@ -226,6 +234,7 @@ class PreviewJob:
         u8 = display_pixels(self.result, window=_window_for(self.mode, self.tf, self.level, self.width))
         img = image_from_pixels(PREVIEW_IMAGE, u8)
         img["voxel_voyage_mode"] = self.mode
+        img[WARNINGS_PROP] = "\n".join(self.result.warnings)  # the operator reports them
         return img
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from ..core.errors import ValidationError
@@ -111,6 +112,8 @@ def run(args) -> int:
                  skipping=not args.no_skipping, iso_value=args.iso, engine=args.engine, threads=args.threads,
                  processes=args.processes,
                  clip_box_mm=None if args.clip_box is None else (args.clip_box[:3], args.clip_box[3:]))
+    for text in res.warnings:
+        print(f"voxelvoyage render: warning: {args.path}: {text}", file=sys.stderr)
     res.save_png(out)
     if args.out_npy:
         res.save_npy(args.out_npy)
@@ -122,5 +125,6 @@ def run(args) -> int:
         if args.out_npy:
             keep["out_npy"] = str(args.out_npy)
         keep["image_shape"] = list(res.image.shape)
+        keep["warnings"] = list(res.warnings)
         print(json.dumps(_jsonable(keep)))
     return 0

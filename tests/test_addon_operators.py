@@ -136,6 +136,38 @@ def test_preset_window_mode_quality_clip_and_preview(addon, phantom_files):
     assert scene_setup.lights_in(scene) == [] or s.lighting != "OFF"
 
 
+def test_a_ct_preset_on_values_that_are_not_hu_is_reported_not_refused(addon, phantom_files, tmp_path, capfd):
+    bpy = addon
+    from voxel_voyage.addon import operators, pipeline, previews
+    from voxel_voyage.core.io import write_nifti
+    from voxel_voyage.core.volume import Volume
+
+    v = phantom_files["volume"]
+    raw = Volume((v.voxels.astype(np.int32) + 1024).astype(np.int16), spacing_mm=v.spacing_mm, modality="OT")
+    path = write_nifti(raw, tmp_path / "raw.nii.gz")  # scanner values: air at about 0
+    capfd.readouterr()
+    assert _import(bpy, str(path)) == {"FINISHED"}
+    assert "Warning: the preset" in capfd.readouterr().out  # the import operator's report
+    s = bpy.context.scene.voxel_voyage
+    assert bpy.ops.voxel_voyage.apply_preset(preset="CT-Bone") == {"FINISHED"}
+    assert "Warning: the preset 'CT-Bone' expects HU" in capfd.readouterr().out
+    built = operators.rebuild(bpy.context)
+    (text,) = built["warnings"]
+    assert "'CT-Bone' expects HU" in text and "never reach air" in text
+    assert bpy.ops.voxel_voyage.render_preview(mode="dvr", size=16) == {"FINISHED"}
+    (shown,) = previews.image_warnings(s.preview_image)
+    assert "expects HU" in shown
+    assert bpy.ops.voxel_voyage.render_preview(mode="mip", size=16) == {"FINISHED"}
+    assert previews.image_warnings(s.preview_image) == []
+    # the phantom in HU: no warning anywhere
+    assert _import(bpy, phantom_files["nifti"]) == {"FINISHED"}
+    assert operators.rebuild(bpy.context)["warnings"] == []
+    obj = bpy.context.view_layer.objects.active
+    assert pipeline.apply_mode(bpy.context, obj, preset="CT-Bone", mode="xray")["warnings"] == []
+    assert bpy.ops.voxel_voyage.render_preview(mode="dvr", size=16) == {"FINISHED"}
+    assert previews.image_warnings(s.preview_image) == []
+
+
 class _Layout:
     """Records what a panel draws; any attribute is a drawing call returning another recorder."""
 

@@ -23,7 +23,8 @@ from .raycast import raycast
 from .sampling import INTERPOLATIONS
 from .shearwarp import NotSupported, shear_warp
 
-__all__ = ["render", "RenderResult", "MODES", "ENGINES", "build_mode", "to_display"]
+__all__ = ["render", "RenderResult", "MODES", "ENGINES", "build_mode", "to_display", "value_warnings",
+           "HU_AIR_CHECK"]
 
 #: threads of the slice-order engine when ``render(threads=None)``.  One: on the 2-core bench
 #: machine two row bands on threads ran at 0.8-1.0x the speed of one (the interpreter lock between
@@ -55,6 +56,8 @@ class RenderResult:
         ``coverage`` (H, W) (1 where rays met the volume), X-ray
         ``transmission`` (Beer-Lambert ``exp(-image)``), iso ``depth_mm``,
         importance ``focus_mask``.
+    warnings : list of str
+        Sentences for the user (see :func:`value_warnings`); the image is made all the same.
     """
 
     image: np.ndarray
@@ -63,6 +66,8 @@ class RenderResult:
     camera: Camera | None = None
     mode: str = ""
     window: tuple | None = None
+    #: what the caller should be told about this image (e.g. a CT preset on values that are not HU)
+    warnings: list = field(default_factory=list)
 
     def to_uint8(self, *, window=None) -> np.ndarray:
         return to_display(self, window=window)
@@ -114,6 +119,42 @@ def to_display(result: RenderResult, *, window=None, background=(0.0, 0.0, 0.0))
     level, width = float(window[0]), float(window[1])
     f = (img - (level - width / 2.0)) / width
     return (np.clip(f, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+#: lowest value of a CT in HU that holds air (-1000 HU) somewhere; volumes whose values all lie above
+#: it and that do not say they are HU are probably not HU (raw scanner units, MR, a mask)
+HU_AIR_CHECK = -500.0
+
+
+def value_warnings(volume: Volume, *, tf=None, mode: str, vmin: float, vmax: float) -> list:
+    """What to tell the user before trusting an image of these values with this transfer function.
+
+    A CT preset (``tf.units == "HU"``) or the X-ray mode (which turns HU into attenuation) on a
+    volume that is MR, or that does not say its values are HU and holds nothing as low as air
+    (:data:`HU_AIR_CHECK`), classifies the wrong tissues; an MR preset on a CT in HU likewise.
+    Returns sentences (empty when nothing looks wrong); the render goes on either way.
+    """
+    out = []
+    units = str(volume.units).strip()
+    modality = str(volume.modality).strip().upper()
+    says_hu = units.upper() == "HU"
+    rng = f"{vmin:g} to {vmax:g}" + (f" {units}" if units else "")
+    wants_hu = mode == "xray" or (tf is not None and str(getattr(tf, "units", "")).upper() == "HU")
+    if mode == "xray":
+        what, harm, fix = "the X-ray mode", "the attenuation is wrong", "convert the values to HU"
+    else:
+        what = f"the preset {getattr(tf, 'name', '')!r}"
+        harm, fix = "its classes fall on the wrong tissues", "convert the values to HU, or pick a preset made for them"
+    if wants_hu and modality == "MR":
+        out.append(f"{what} is made for CT, but this volume is MR (values {rng}): {harm}")
+    elif wants_hu and not says_hu and vmin > HU_AIR_CHECK:
+        out.append(f"{what} expects HU, but these values ({rng}, units {repr(units) if units else 'not given'}) "
+                   f"never reach air (about -1000 HU): if they are not HU, {harm} ({fix})")
+    elif (mode != "xray" and tf is not None and str(getattr(tf, "modality", "")).upper() == "MR"
+          and (modality == "CT" or says_hu)):
+        out.append(f"the preset {getattr(tf, 'name', '')!r} is made for MR, but this volume is CT in HU "
+                   f"(values {rng}); choose a CT preset")
+    return out
 
 
 def _default_tf(volume: Volume):
@@ -306,6 +347,8 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
                    mu_water_per_mm=mu_water_per_mm, background=background, labels=labels, objects=objects)
     if mode == "twolevel":
         m.prepare(vmin=vmin, vmax=vmax, lut_size=lut_size, bricks=bricks)
+    warnings = value_warnings(volume, tf=tf_obj if mode not in SCALAR_MODES else None, mode=mode, vmin=vmin,
+                              vmax=vmax)
     mode_labels = labels if m.needs_labels else None
     focus_labels = labels if (importance is not None and importance.label is not None) else None
     t_setup = time.perf_counter() - t0
@@ -334,7 +377,7 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
         img = np.zeros(shape, np.float32) if m.rgba or mode == "xray" else np.full(shape, background, np.float32)
         stats = {"samples": 0, "samples_skipped": 0, "rays_terminated_early": 0, "samples_terminated": 0,
                  "samples_brute_force": 0, "engine": "none", "step_mm": step_mm, "seconds": 0.0}
-        return RenderResult(img, stats, {"coverage": np.zeros((h, w), np.float32)}, camera, mode, window)
+        return RenderResult(img, stats, {"coverage": np.zeros((h, w), np.float32)}, camera, mode, window, warnings)
     if importance is not None and engine == "raycast":
         raise ValidationError("importance sampling is implemented in the slice-order engine (engine='auto')")
     out, stats = run(engine, importance)
@@ -361,4 +404,5 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     stats["lut"] = {"hu_min": vmin, "hu_max": vmax, "size": lut_size}
     stats["early_termination"] = None if early_termination in (None, False) else float(early_termination)
     stats["skipping"] = bool(skipping)
-    return RenderResult(image=image, stats=stats, extras=extras, camera=camera, mode=mode, window=window)
+    return RenderResult(image=image, stats=stats, extras=extras, camera=camera, mode=mode, window=window,
+                        warnings=warnings)
