@@ -278,6 +278,44 @@ def test_slice_order_matches_the_reference_ray_caster(mode):
         assert np.sqrt(np.mean((a - b) ** 2)) / scale < 0.01
 
 
+def test_slab_blocks_stop_at_the_volume_edge_in_plane(monkeypatch):
+    """Blocks of voxels never reach beyond the volume in-plane (every resampling path clamps to the
+    block, so a sample past the last voxel centre reads that voxel), except for pre-classified
+    blocks, which take voxel gradients on the block, and axes one voxel thick."""
+    from voxel_voyage.core.render import shearwarp as sw
+
+    assert sw._within_volume(-3, 10, 8) == (0, 7)
+    assert sw._within_volume(2, 5, 8) == (2, 5)
+    assert sw._within_volume(-3, 2, 1) == (-3, 2)  # one voxel: a lerp needs two, edge copies fill in
+    assert sw._within_volume(9, 12, 8) == (9, 12)  # nothing left inside: as it was
+    calls = []
+    real = sw.extract_block
+
+    def spy(vox, axis, k_range, u_range, v_range, **kw):
+        calls.append((vox.shape, axis, kw.get("axes"), u_range, v_range))
+        return real(vox, axis, k_range, u_range, v_range, **kw)
+
+    monkeypatch.setattr(sw, "extract_block", spy)
+    vol = blob_volume(dtype=np.float32)
+    cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=40)
+    for kw in (dict(mode="mip"), dict(mode="minip"), dict(mode="dvr", tf=cls), dict(mode="iso", tf=cls)):
+        calls.clear()
+        a = render(vol, camera=cam, engine="shearwarp", step_mm=0.5, processes=1, **kw).image
+        assert calls
+        for shape, _, axes, u_range, v_range in calls:
+            for (lo, hi), ax in zip((u_range, v_range), axes):
+                assert 0 <= lo <= hi <= shape[ax] - 1
+        if kw["mode"] != "iso":  # (first hits land on other sample positions than the ray caster's)
+            b = render(vol, camera=cam, engine="raycast", step_mm=0.5, **kw).image
+            assert np.sqrt(np.mean((a - b) ** 2)) / max(float(np.abs(b).max()), 1e-6) < 0.01
+    calls.clear()
+    render(vol, camera=cam, engine="shearwarp", step_mm=0.5, processes=1, mode="dvr", tf=cls,
+           classification="pre")
+    assert any(lo < 0 or hi > shape[ax] - 1 for shape, _, axes, u_range, v_range in calls
+               for (lo, hi), ax in zip((u_range, v_range), axes))
+
+
 def test_two_threads_give_the_same_image_as_one():
     vol = blob_volume(dtype=np.float32)
     cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
