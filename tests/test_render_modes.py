@@ -316,6 +316,31 @@ def test_slab_blocks_stop_at_the_volume_edge_in_plane(monkeypatch):
                for (lo, hi), ax in zip((u_range, v_range), axes))
 
 
+def test_a_batch_of_planes_resampled_over_part_of_the_rectangle_is_that_part_of_the_whole():
+    """Dense slabs resample each batch of planes over the union of its planes' valid rectangles only
+    (they drift along a slab); the values are those of the whole rectangle, bit for bit."""
+    from voxel_voyage.core.render import shearwarp as sw
+    from voxel_voyage.core.render.geometry import clip_region
+    from voxel_voyage.core.render.sampling import extract_block
+
+    vol = blob_volume(dtype=np.float32)
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=40)
+    plan = sw.view_plan(vol, cam, clip_region(vol), 0.5)
+    n_u, n_v, n_p = (int(x) for x in plan.n_uvp)
+    data = extract_block(vol.voxels, plan.p, (0, n_p - 1), (0, n_u - 1), (0, n_v - 1), axes=(plan.u, plan.v))
+    blk = sw._Block(data, 0, 0, 0, n_p)
+    mid = (plan.m_lo + plan.m_hi) // 2
+    ms = list(range(mid - 3, mid + 3))
+    rect = (0, plan.NA, 0, plan.NB)
+    prep = sw._PreparedPlanes(plan, blk, ms, rect)
+    assert prep.ok
+    whole = prep.resample(1, 5)
+    assert whole.shape == (4, plan.NB, plan.NA)
+    for sub in ((3, plan.NA - 5, 2, plan.NB - 7), (0, 1, 0, 1), (0, plan.NA, plan.NB // 2, plan.NB)):
+        part = prep.resample(1, 5, sub)
+        np.testing.assert_array_equal(part, whole[:, sub[2]:sub[3], sub[0]:sub[1]])
+
+
 def test_two_threads_give_the_same_image_as_one():
     vol = blob_volume(dtype=np.float32)
     cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})

@@ -1003,22 +1003,30 @@ class _PreparedPlanes:
         self._flat = data.reshape(nk * nu, nv)
         self._na, self._nb, self._nkuv = na, nb, (nk, nu, nv)
 
-    def resample(self, n0: int, n1: int) -> np.ndarray:
-        """Planes ``ms[n0:n1]`` over ``rect``, transposed: C-order (n1 - n0, nb, na)."""
+    def resample(self, n0: int, n1: int, sub=None) -> np.ndarray:
+        """Planes ``ms[n0:n1]`` over ``rect``, transposed: C-order (n1 - n0, nb, na); or over the part
+        ``sub`` = (a0, a1, b0, b1) of ``rect`` (offsets within it): (n1 - n0, b1 - b0, a1 - a0)."""
         q = n1 - n0
-        na, nb = self._na, self._nb
         nk, nu, nv = self._nkuv
-        X = _csr_times(_indptr(q * na, 4), self._cols[n0:n1].reshape(-1), self._w[n0:n1].reshape(-1), nk * nu,
-                       self._flat)
-        c0 = int(self._iv_lo[n0:n1].min())
-        c1 = int(self._iv_hi[n0:n1].max()) + 2
+        if sub is None:
+            sa, sb = slice(0, self._na), slice(0, self._nb)
+        else:
+            sa, sb = slice(sub[0], sub[1]), slice(sub[2], sub[3])
+        na, nb = sa.stop - sa.start, sb.stop - sb.start
+        cols, w, iv, wv = self._cols[n0:n1, sa], self._w[n0:n1, sa], self._iv[n0:n1, sb], self._wv[n0:n1, sb]
+        X = _csr_times(_indptr(q * na, 4), cols.reshape(-1), w.reshape(-1), nk * nu, self._flat)
+        if sub is None:
+            c0 = int(self._iv_lo[n0:n1].min())
+            c1 = int(self._iv_hi[n0:n1].max()) + 2
+        else:
+            c0 = int(iv.min())
+            c1 = int(iv.max()) + 2
         nc = c1 - c0
         Xt = np.ascontiguousarray(X.reshape(q, na, nv)[:, :, c0:c1].transpose(0, 2, 1))  # (q, nc, na)
         cv = np.empty((q, nb, 2), np.int32)
-        np.add(self._iv[n0:n1], (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None],
-               out=cv[..., 0])
+        np.add(iv, (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None], out=cv[..., 0])
         np.add(cv[..., 0], 1, out=cv[..., 1])
-        return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), self._wv[n0:n1].reshape(-1), q * nc,
+        return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), np.ascontiguousarray(wv).reshape(-1), q * nc,
                           Xt.reshape(q * nc, na)).reshape(q, nb, na)
 
 
@@ -2560,15 +2568,20 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
     prep = _PreparedPlanes(plan, blk, [t[0] for t in todo], crect) if _BATCH_PLANES > 1 else None
     for c in range(0, len(todo), _BATCH_PLANES):
         chunk = todo[c:c + _BATCH_PLANES]
-        Y = prep.resample(c, c + len(chunk)) if prep is not None and prep.ok else None
-        if Y is not None:
+        Y = None
+        if prep is not None and prep.ok:
+            # only the union of the batch's valid rectangles (the planes' rectangles drift along a slab)
+            # (oblique MIP: 7 % fewer samples resampled, bit-identical)
+            ua0, ua1 = min(t[1] for t in chunk), max(t[2] for t in chunk)
+            ub0, ub1 = min(t[3] for t in chunk), max(t[4] for t in chunk)
+            Y = prep.resample(c, c + len(chunk), (ua0 - ca0, ua1 - ca0, ub0 - cb0, ub1 - cb0))
             stats["samples_interpolated"] += Y.size
         for n, (m, a0, a1, b0, b1) in enumerate(chunk):
             if Y is None:
                 R = _resample_t(plan, blk, m, (a0, a1, b0, b1))
                 stats["samples_interpolated"] += R.size
             else:
-                R = Y[n, b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0]
+                R = Y[n, b0 - ub0:b1 - ub0, a0 - ua0:a1 - ua0]
             s_loc = {k: arr[b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0] for k, arr in acc_t.items()}
             mode.sample(s_loc, R, length, ctx)
             stats["samples"] += (a1 - a0) * (b1 - b0)
