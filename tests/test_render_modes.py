@@ -282,6 +282,7 @@ def test_slab_blocks_stop_at_the_volume_edge_in_plane(monkeypatch):
     """Blocks of voxels never reach beyond the volume in-plane (every resampling path clamps to the
     block, so a sample past the last voxel centre reads that voxel), except for pre-classified
     blocks, which take voxel gradients on the block, and axes one voxel thick."""
+    from voxel_voyage.core.render import sampling
     from voxel_voyage.core.render import shearwarp as sw
 
     assert sw._within_volume(-3, 10, 8) == (0, 7)
@@ -296,6 +297,8 @@ def test_slab_blocks_stop_at_the_volume_edge_in_plane(monkeypatch):
         return real(vox, axis, k_range, u_range, v_range, **kw)
 
     monkeypatch.setattr(sw, "extract_block", spy)
+    monkeypatch.setattr(sampling, "SLAB_CACHE_MAX_MB", 0)  # blocks, not views of a kept copy
+    sampling.clear_slab_cache()
     vol = blob_volume(dtype=np.float32)
     cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
     cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=40)
@@ -314,6 +317,59 @@ def test_slab_blocks_stop_at_the_volume_edge_in_plane(monkeypatch):
            classification="pre")
     assert any(lo < 0 or hi > shape[ax] - 1 for shape, _, axes, u_range, v_range in calls
                for (lo, hi), ax in zip((u_range, v_range), axes))
+
+
+def test_a_repeated_render_reads_a_kept_slab_order_copy_and_gives_the_same_image(monkeypatch):
+    """The second render of the same voxels along the same principal axis keeps one read-only float32
+    copy in slab order and takes views of it instead of converted blocks; bit-identical images."""
+    import sys
+
+    from voxel_voyage.core.render import sampling
+    from voxel_voyage.core.render import shearwarp as sw
+    from voxel_voyage.core.render.geometry import clip_region
+
+    monkeypatch.setattr(sampling, "SLAB_CACHE_IN_BLENDER", True)
+    sampling.clear_slab_cache()
+    vol = blob_volume(dtype=np.int16)
+    cls = ramp_classifier(-600, 400, 0.2, shading={"enabled": True})
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=40)
+    plan = sw.view_plan(vol, cam, clip_region(vol), 0.5)
+    axes = (plan.u, plan.v)
+    extracted = []
+    real = sw.extract_block
+    monkeypatch.setattr(sw, "extract_block", lambda *a, **k: extracted.append(1) or real(*a, **k))
+    for kw in (dict(mode="mip"), dict(mode="dvr", tf=cls, shading=None), dict(mode="dvr", tf=cls, shading="post")):
+        monkeypatch.setattr(sampling, "SLAB_CACHE_MAX_MB", 0)
+        sampling.clear_slab_cache()
+        ref = render(vol, camera=cam, step_mm=0.5, processes=1, **kw).image
+        monkeypatch.setattr(sampling, "SLAB_CACHE_MAX_MB", 512)
+        first = render(vol, camera=cam, step_mm=0.5, processes=1, **kw).image
+        assert sampling.kept_slab_volume(vol.voxels, plan.p, axes) is None  # asked once: nothing kept
+        extracted.clear()
+        second = render(vol, camera=cam, step_mm=0.5, processes=1, **kw).image
+        kept = sampling.kept_slab_volume(vol.voxels, plan.p, axes)
+        assert kept is not None and not extracted  # views only
+        assert kept.dtype == np.float32 and kept.flags.c_contiguous and not kept.flags.writeable
+        np.testing.assert_array_equal(kept, np.moveaxis(vol.voxels, [plan.p, *axes], [0, 1, 2]))
+        for img in (first, second):
+            np.testing.assert_array_equal(img, ref)
+        two = render(vol, camera=cam, step_mm=0.5, processes=2, **kw).image  # forked workers see it too
+        np.testing.assert_allclose(two, ref, rtol=1e-5, atol=1e-5)
+    # one copy at a time: another axis replaces it; too large or inside Blender: none
+    other = (plan.p + 1) % 3
+    rest = tuple(a for a in range(3) if a != other)
+    for _ in range(2):
+        sampling.slab_order_volume(vol.voxels, other, rest)
+    assert sampling.kept_slab_volume(vol.voxels, other, rest) is not None
+    assert sampling.kept_slab_volume(vol.voxels, plan.p, axes) is None
+    monkeypatch.setattr(sampling, "SLAB_CACHE_MAX_MB", vol.voxels.size * 4 / 2 ** 20 / 2)
+    sampling.clear_slab_cache()
+    assert all(sampling.slab_order_volume(vol.voxels, plan.p, axes) is None for _ in range(3))
+    monkeypatch.setattr(sampling, "SLAB_CACHE_MAX_MB", 512)
+    monkeypatch.setattr(sampling, "SLAB_CACHE_IN_BLENDER", False)
+    monkeypatch.setitem(sys.modules, "bpy", object())
+    assert all(sampling.slab_order_volume(vol.voxels, plan.p, axes) is None for _ in range(3))
+    sampling.clear_slab_cache()
 
 
 def test_a_batch_of_planes_resampled_over_part_of_the_rectangle_is_that_part_of_the_whole():

@@ -5,19 +5,35 @@ position in the outer half voxel (or further out) takes the value of the
 nearest edge, which is what makes the voxel-edge box ``[-0.5, n - 0.5]``
 render every voxel at full thickness.
 
-Nothing here makes a float64 (or any full-size) copy of the voxels:
-point samples gather the 8 neighbours directly from the (int16) array,
-and :func:`extract_block` converts only the requested sub-block of slices
-to float32.
+Nothing here makes a float64 copy of the voxels: point samples gather the
+8 neighbours directly from the (int16) array, and :func:`extract_block`
+converts only the requested sub-block of slices to float32.  The one
+full-size copy is :func:`slab_order_volume`'s, for renders that repeat: one
+float32 volume in slab order at a time, within :data:`SLAB_CACHE_MAX_MB`.
 """
 
 from __future__ import annotations
+
+import sys
+import threading
+import weakref
 
 import numpy as np
 
 from ..small_linalg import rows_times
 
-__all__ = ["sample_points", "gradient_points", "extract_block", "fastest_axis", "INTERPOLATIONS"]
+__all__ = ["sample_points", "gradient_points", "extract_block", "fastest_axis", "INTERPOLATIONS",
+           "slab_order_volume", "kept_slab_volume", "clear_slab_cache", "SLAB_CACHE_MAX_MB",
+           "SLAB_CACHE_IN_BLENDER"]
+
+#: largest float32 copy of a volume in slab order that :func:`slab_order_volume` keeps, in MB (0: none)
+SLAB_CACHE_MAX_MB = 512
+#: keep it inside Blender too (off: Blender holds the study as a VDB grid already, and its previews
+#: are small renders that gain little from it)
+SLAB_CACHE_IN_BLENDER = False
+_SLAB_LOCK = threading.Lock()
+_SLAB_KEPT = {}  # "key", "ref", "array": the one copy kept
+_SLAB_ASKED = {}  # key -> (weak reference to the voxels, times asked)
 
 INTERPOLATIONS = ("linear", "nearest")
 
@@ -154,3 +170,64 @@ def extract_block(vox: np.ndarray, axis: int, k_range: tuple, u_range: tuple, v_
     if ve < nv:
         out[:, :, ve:] = out[:, :, ve - 1:ve]
     return out
+
+
+def _slab_key(vox: np.ndarray, axis: int, axes) -> tuple:
+    return (id(vox), int(axis), tuple(int(a) for a in axes), vox.shape, vox.strides, vox.dtype.str)
+
+
+def slab_order_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
+    """The voxels as one read-only float32 C-order array in (``axis``, ``axes[0]``, ``axes[1]``) order,
+    or None.
+
+    A slab's block is then a view of it instead of a converted copy (about 0.8 ms per slab block of
+    2.4 M voxels on the bench machine).  The copy is made only the second time the same voxels and
+    axis are asked for (a render that is not repeated converts no whole volume), only where it fits
+    :data:`SLAB_CACHE_MAX_MB`, and one is kept at a time (asking for another volume or axis
+    replaces it), and not inside Blender unless :data:`SLAB_CACHE_IN_BLENDER`.  Making it costs a
+    conversion pass and the first touch of its memory (0.4-0.65 s for 141-400 MB on the bench
+    machine); each render after that saves the blocks' conversion (oblique MIP 0.82-0.92x, composite
+    0.92-0.96x the time).  Like the brick grid, it assumes the voxels are not changed in place.
+    """
+    if SLAB_CACHE_MAX_MB <= 0 or vox.ndim != 3 or vox.size * 4 > SLAB_CACHE_MAX_MB * 2 ** 20:
+        return None
+    if "bpy" in sys.modules and not SLAB_CACHE_IN_BLENDER:
+        return None
+    key = _slab_key(vox, axis, axes)
+    with _SLAB_LOCK:
+        ref = _SLAB_KEPT.get("ref")
+        if _SLAB_KEPT.get("key") == key and ref is not None and ref() is vox:
+            return _SLAB_KEPT["array"]
+        seen = _SLAB_ASKED.get(key)
+        count = seen[1] + 1 if seen is not None and seen[0]() is vox else 1
+        if len(_SLAB_ASKED) > 16:
+            _SLAB_ASKED.clear()
+        try:
+            _SLAB_ASKED[key] = (weakref.ref(vox), count)
+        except TypeError:  # an array type without weak references: never kept
+            return None
+        if count < 2:
+            return None
+        _SLAB_KEPT.clear()  # the old copy goes before the new one is made
+        order = [int(axis)] + [int(a) for a in axes]
+        arr = np.ascontiguousarray(np.moveaxis(vox, order, [0, 1, 2]), dtype=np.float32)
+        arr.setflags(write=False)
+        _SLAB_KEPT.update(key=key, ref=weakref.ref(vox), array=arr)
+        return arr
+
+
+def kept_slab_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
+    """The copy :func:`slab_order_volume` keeps for these voxels and axis, if it keeps one (never makes it)."""
+    key = _slab_key(vox, axis, axes)
+    with _SLAB_LOCK:
+        ref = _SLAB_KEPT.get("ref")
+        if _SLAB_KEPT.get("key") == key and ref is not None and ref() is vox:
+            return _SLAB_KEPT["array"]
+    return None
+
+
+def clear_slab_cache() -> None:
+    """Drop the kept slab-order copy (and what was asked for)."""
+    with _SLAB_LOCK:
+        _SLAB_KEPT.clear()
+        _SLAB_ASKED.clear()

@@ -52,7 +52,7 @@ from ..small_linalg import inv3, rows_times
 from . import parallel
 from .geometry import ClipRegion, ray_intervals
 from .modes import _ROW16, MIP, Average, Composite, MinIP, Mode, SampleContext, XRay
-from .sampling import extract_block
+from .sampling import extract_block, kept_slab_volume, slab_order_volume
 
 __all__ = ["shear_warp", "ShearWarpPlan", "NotSupported", "view_plan", "clear_view_cache", "VIEW_CACHE_SIZE",
            "VIEW_CACHE_MAX_MB"]
@@ -1616,6 +1616,9 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     else:
         kw = dict(interpolation=interpolation, skipping=skipping, bricks=bricks, beta=beta, importance=importance,
                   labels=labels, focus_labels=focus_labels, dense_fraction=dense_fraction)
+        if mode.value_source == "scalar":
+            # the kept slab-order copy, asked for here so that forked workers find it made
+            slab_order_volume(vox, plan.p, (plan.u, plan.v))
         processes = parallel.choose_processes(processes, plan.brute_force_samples)
         if processes > 1 and getattr(mode, "order_free", False) and plan.m_hi > plan.m_lo:
             _run_depth_split(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
@@ -2349,7 +2352,20 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
     bu1 = int(math.floor(max(us))) + 3
     bv0 = int(math.floor(min(vs))) - 2
     bv1 = int(math.floor(max(vs))) + 3
+    in_plane = None
     if not pre:
+        in_plane = kept_slab_volume(vox, plan.p, (plan.u, plan.v))  # made (or not) by shear_warp
+    if in_plane is not None:
+        cv0, cv1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
+        if (cv1 - cv0 + 1) < SLAB_VIEW_MIN_SHARE * in_plane.shape[2] or min(in_plane.shape[1:]) < 2:
+            # a narrow region (the sparse products would run over every column), or an axis one
+            # voxel thick (lerps need two elements: the block's edge copies give them)
+            in_plane = None
+    if in_plane is not None:
+        # a view of the volume's kept float32 copy in slab order, whole in-plane (k_lo, k_hi lie inside)
+        data = in_plane[k_lo:k_hi + 1]
+        bu0, bu1, bv0, bv1 = 0, in_plane.shape[1] - 1, 0, in_plane.shape[2] - 1
+    elif not pre:
         # In-plane, the block stops at the volume's edge: every resampling path clamps its indices to
         # the block, so a sample beyond the last voxel centre reads that voxel, as the ray caster
         # does, instead of a lerp of two replicated copies of it (the same value within a rounding).
@@ -2359,7 +2375,8 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
         # are taken on the block; so does an axis one voxel thick: lerps need two elements.)
         bu0, bu1 = _within_volume(bu0, bu1, int(plan.n_uvp[0]))
         bv0, bv1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
-    data = extract_block(vox, plan.p, (k_lo, k_hi), (bu0, bu1), (bv0, bv1), axes=(plan.u, plan.v))
+    if in_plane is None:
+        data = extract_block(vox, plan.p, (k_lo, k_hi), (bu0, bu1), (bv0, bv1), axes=(plan.u, plan.v))
     if pre:
         data = _preclassify_block(plan, mode, data, G)
         k_lo += 1
@@ -2401,6 +2418,11 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
             plane = _TransposedPlanes(plan, blk, rect, stats)
         _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix,
                       cnt_tile, lblk, nearest, km, transposed=isinstance(plane, _TransposedPlanes))
+
+
+#: a region takes a view of the kept slab-order volume (:func:`.sampling.slab_order_volume`) when its
+#: columns (the block's fastest axis) span at least this share of the volume's
+SLAB_VIEW_MIN_SHARE = 0.75
 
 
 def _within_volume(lo: int, hi: int, n: int):
