@@ -176,6 +176,14 @@ def _slab_key(vox: np.ndarray, axis: int, axes) -> tuple:
     return (id(vox), int(axis), tuple(int(a) for a in axes), vox.shape, vox.strides, vox.dtype.str)
 
 
+def _kept(key, vox):
+    """The kept copy if it is of ``vox`` under ``key`` (call with the lock held), else None."""
+    ref = _SLAB_KEPT.get("ref")
+    if _SLAB_KEPT.get("key") == key and ref is not None and ref() is vox:
+        return _SLAB_KEPT["array"]
+    return None
+
+
 def slab_order_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
     """The voxels as one read-only float32 C-order array in (``axis``, ``axes[0]``, ``axes[1]``) order,
     or None.
@@ -195,9 +203,9 @@ def slab_order_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
         return None
     key = _slab_key(vox, axis, axes)
     with _SLAB_LOCK:
-        ref = _SLAB_KEPT.get("ref")
-        if _SLAB_KEPT.get("key") == key and ref is not None and ref() is vox:
-            return _SLAB_KEPT["array"]
+        hit = _kept(key, vox)
+        if hit is not None:
+            return hit
         seen = _SLAB_ASKED.get(key)
         count = seen[1] + 1 if seen is not None and seen[0]() is vox else 1
         if len(_SLAB_ASKED) > 16:
@@ -218,12 +226,8 @@ def slab_order_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
 
 def kept_slab_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
     """The copy :func:`slab_order_volume` keeps for these voxels and axis, if it keeps one (never makes it)."""
-    key = _slab_key(vox, axis, axes)
     with _SLAB_LOCK:
-        ref = _SLAB_KEPT.get("ref")
-        if _SLAB_KEPT.get("key") == key and ref is not None and ref() is vox:
-            return _SLAB_KEPT["array"]
-    return None
+        return _kept(_slab_key(vox, axis, axes), vox)
 
 
 def clear_slab_cache() -> None:

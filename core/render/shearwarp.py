@@ -998,8 +998,6 @@ class _PreparedPlanes:
         np.subtract(np.float32(1.0), fv, out=wv[..., 0])
         wv[..., 1] = fv
         self._w, self._cols, self._wv, self._iv = w, cols, wv, iv
-        self._iv_lo = iv.min(axis=1)
-        self._iv_hi = iv.max(axis=1)
         self._flat = data.reshape(nk * nu, nv)
         self._na, self._nb, self._nkuv = na, nb, (nk, nu, nv)
 
@@ -1015,12 +1013,8 @@ class _PreparedPlanes:
         na, nb = sa.stop - sa.start, sb.stop - sb.start
         cols, w, iv, wv = self._cols[n0:n1, sa], self._w[n0:n1, sa], self._iv[n0:n1, sb], self._wv[n0:n1, sb]
         X = _csr_times(_indptr(q * na, 4), cols.reshape(-1), w.reshape(-1), nk * nu, self._flat)
-        if sub is None:
-            c0 = int(self._iv_lo[n0:n1].min())
-            c1 = int(self._iv_hi[n0:n1].max()) + 2
-        else:
-            c0 = int(iv.min())
-            c1 = int(iv.max()) + 2
+        c0 = int(iv.min())
+        c1 = int(iv.max()) + 2
         nc = c1 - c0
         Xt = np.ascontiguousarray(X.reshape(q, na, nv)[:, :, c0:c1].transpose(0, 2, 1))  # (q, nc, na)
         cv = np.empty((q, nb, 2), np.int32)
@@ -2352,30 +2346,23 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
     bu1 = int(math.floor(max(us))) + 3
     bv0 = int(math.floor(min(vs))) - 2
     bv1 = int(math.floor(max(vs))) + 3
-    in_plane = None
-    if not pre:
-        in_plane = kept_slab_volume(vox, plan.p, (plan.u, plan.v))  # made (or not) by shear_warp
-    if in_plane is not None:
-        cv0, cv1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
-        if (cv1 - cv0 + 1) < SLAB_VIEW_MIN_SHARE * in_plane.shape[2] or min(in_plane.shape[1:]) < 2:
-            # a narrow region (the sparse products would run over every column), or an axis one
-            # voxel thick (lerps need two elements: the block's edge copies give them)
-            in_plane = None
+    in_plane = None if pre else _slab_view(plan, vox, bv0, bv1)
     if in_plane is not None:
         # a view of the volume's kept float32 copy in slab order, whole in-plane (k_lo, k_hi lie inside)
         data = in_plane[k_lo:k_hi + 1]
         bu0, bu1, bv0, bv1 = 0, in_plane.shape[1] - 1, 0, in_plane.shape[2] - 1
-    elif not pre:
-        # In-plane, the block stops at the volume's edge: every resampling path clamps its indices to
-        # the block, so a sample beyond the last voxel centre reads that voxel, as the ray caster
-        # does, instead of a lerp of two replicated copies of it (the same value within a rounding).
-        # Replicating the edge columns, on the fastest axis of the block, was half of the block's
-        # cost, and the wider block made the products wider too: oblique MIP and MinIP 0.87-0.90x
-        # the time in one process.  (Pre-classified blocks keep their margins: their voxel gradients
-        # are taken on the block; so does an axis one voxel thick: lerps need two elements.)
-        bu0, bu1 = _within_volume(bu0, bu1, int(plan.n_uvp[0]))
-        bv0, bv1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
-    if in_plane is None:
+    else:
+        if not pre:
+            # In-plane, the block stops at the volume's edge: every resampling path clamps its indices
+            # to the block, so a sample beyond the last voxel centre reads that voxel, as the ray
+            # caster does, instead of a lerp of two replicated copies of it (the same value within a
+            # rounding).  Replicating the edge columns, on the fastest axis of the block, was half of
+            # the block's cost, and the wider block made the products wider too: oblique MIP and
+            # MinIP 0.87-0.90x the time in one process.  (Pre-classified blocks keep their margins:
+            # their voxel gradients are taken on the block; so does an axis one voxel thick: lerps
+            # need two elements.)
+            bu0, bu1 = _within_volume(bu0, bu1, int(plan.n_uvp[0]))
+            bv0, bv1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
         data = extract_block(vox, plan.p, (k_lo, k_hi), (bu0, bu1), (bv0, bv1), axes=(plan.u, plan.v))
     if pre:
         data = _preclassify_block(plan, mode, data, G)
@@ -2423,6 +2410,18 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
 #: a region takes a view of the kept slab-order volume (:func:`.sampling.slab_order_volume`) when its
 #: columns (the block's fastest axis) span at least this share of the volume's
 SLAB_VIEW_MIN_SHARE = 0.75
+
+
+def _slab_view(plan, vox, bv0: int, bv1: int):
+    """The kept slab-order copy of ``vox`` (made, or not, by :func:`shear_warp`) where a region whose
+    block columns are bv0..bv1 may take a view of it, else None: not for a narrow region (the sparse
+    products would run over every column), nor where an in-plane axis is one voxel thick (lerps need
+    two elements: a block's edge copies give them)."""
+    kept = kept_slab_volume(vox, plan.p, (plan.u, plan.v))
+    if kept is None or min(kept.shape[1:]) < 2:
+        return None
+    c0, c1 = _within_volume(bv0, bv1, int(plan.n_uvp[1]))
+    return kept if c1 - c0 + 1 >= SLAB_VIEW_MIN_SHARE * kept.shape[2] else None
 
 
 def _within_volume(lo: int, hi: int, n: int):
