@@ -744,18 +744,17 @@ class Composite(Mode):
         or the hull covers every value."""
         bounds = self.cls.opaque_bounds()
         if bounds is None:
-            m = np.zeros(v.shape, bool)
+            return np.empty(0, np.intp)  # no entry has opacity
+        lo, hi = bounds
+        if lo == -np.inf and hi == np.inf:
+            return None
+        if lo == -np.inf:
+            m = np.logical_not(v > hi)  # NaN takes the first entry, which is opaque here
+        elif hi == np.inf:
+            m = v >= lo
         else:
-            lo, hi = bounds
-            if lo == -np.inf and hi == np.inf:
-                return None
-            if lo == -np.inf:
-                m = np.logical_not(v > hi)  # NaN takes the first entry, which is opaque here
-            elif hi == np.inf:
-                m = v >= lo
-            else:
-                m = v >= lo
-                m &= v <= hi
+            m = v >= lo
+            m &= v <= hi
         if ctx.valid is not None:
             m &= np.asarray(ctx.valid, dtype=bool)
         if np.count_nonzero(m) > OPAQUE_GATHER_MAX_SHARE * m.size:
