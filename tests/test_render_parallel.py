@@ -62,7 +62,10 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
         one = render(vol, camera=c, step_mm=1.0, processes=1, **kw)
         four = render(vol, camera=c, step_mm=1.0, processes=4, **kw)
         assert four.stats["processes"] >= 2
-        np.testing.assert_allclose(four.image, one.image, rtol=1e-6, atol=2e-6)
+        # beta-acceleration's coarse tiles are composited in compact regions, whose boxes depend on
+        # the bands: rays that early termination stopped may stop at another plane there
+        tol = (1.0 - 0.99) if kw.get("beta") else 2e-6
+        np.testing.assert_allclose(four.image, one.image, rtol=1e-6, atol=tol)
         for key in ("samples_brute_force", "samples", "samples_skipped", "rays_terminated_early"):
             assert four.stats[key] >= 0
         assert four.stats["samples_brute_force"] == one.stats["samples_brute_force"]

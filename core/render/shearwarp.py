@@ -433,6 +433,7 @@ class ShearWarpPlan:
 
         b = copy.copy(self)
         b.__dict__.pop("_valid_rects", None)  # they depend on the rows
+        b.__dict__.pop("_band_rates", None)
         b.__dict__.pop("_memo", None)
         b._view_memo = {}
         r0, r1 = a_lo - h_lo, a_hi + h_hi
@@ -484,6 +485,7 @@ class ShearWarpPlan:
 
         self.__dict__.setdefault("_view_memo", {})
         self.__dict__.setdefault("_valid_rects", {})
+        self.__dict__.setdefault("_band_rates", {})
         b = copy.copy(self)
         b.__dict__.pop("_memo", None)
         return b
@@ -1602,7 +1604,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
     stats = {"samples": 0, "samples_skipped": 0, "samples_terminated": 0, "samples_coarsened": 0,
              "rays_terminated_early": 0, "samples_brute_force": 0, "samples_interpolated": 0,
              "rays": int(np.count_nonzero(plan.me > 0)), "slabs": 0, "slabs_skipped": 0, "dense_slabs": 0,
-             "compact_slabs": 0}
+             "compact_slabs": 0, "samples_compact": 0}
     stats.update(plan.describe())
     if _aligned_reduction(plan, vox, mode, nearest) and labels is None and importance is None:
         _run_aligned(plan, vox, mode, st, stats, threads=threads)
@@ -1622,12 +1624,14 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
             _run_depth_chunks(plan, volume, mode, st, stats, kw, progress=progress, processes=processes)
             stats["threads"] = 1
         else:
-            bands = _bands(plan, processes if processes > 1 else threads * band_split)
+            n_bands = processes if processes > 1 else threads * band_split
+            balance = _BandBalance(plan, mode, kw, n_bands)
+            bands = balance.bands()
             if len(bands) == 1:
                 _run_slabs(plan, volume, mode, st, stats, progress=progress, **kw)
             else:
                 _run_bands(plan, volume, mode, st, stats, bands, kw, progress=progress,
-                           processes=processes > 1, threads=threads)
+                           processes=processes > 1, threads=threads, balance=balance)
             stats["threads"] = 1 if processes > 1 else len(bands)
         stats.setdefault("processes", 1)  # _run_bands records how many processes really rendered
     res = mode.finish(st)
@@ -1655,15 +1659,17 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
 
 
 _BAND_STATS = ("samples", "samples_skipped", "samples_terminated", "rays_terminated_early", "samples_brute_force",
-               "samples_interpolated", "slabs", "slabs_skipped", "dense_slabs", "compact_slabs")
+               "samples_interpolated", "slabs", "slabs_skipped", "dense_slabs", "compact_slabs", "samples_compact")
 
 
-def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes: bool, threads: int):
+def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes: bool, threads: int,
+               balance: "_BandBalance | None" = None):
     """Render row bands of the intermediate image concurrently: threads, or forked processes.
 
     Each band carries one halo tile on each inner side (no samples, resampling margins only).  Thread
     bands write straight into ``st``; a process band writes its own rows into shared buffers, which
-    are copied into ``st`` after every band is done (the first band runs in this process).
+    are copied into ``st`` after every band is done (the first band runs in this process).  Each
+    band's work goes to ``balance`` (:class:`_BandBalance`), which cuts the next render's bands.
     """
     T_ = plan.tile
     jobs = []
@@ -1706,6 +1712,10 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
             futs = [pool.submit(call, j) for j in jobs]
             for fut in futs:
                 fut.result()
+    stats["bands"] = [list(job["rows"]) for job in jobs]
+    if balance is not None:
+        balance.measured([job["rows"] for job in jobs],
+                         [_band_job_work(job["stats"]) for job in jobs])
     parts = []
     for job in jobs:
         a_lo, a_hi = job["rows"]
@@ -1902,25 +1912,124 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
 
 
-def _bands(plan, threads: int):
-    """Row bands of the intermediate image with about equal numbers of samples each."""
+def _band_work(plan) -> np.ndarray:
+    """Samples of every ray between its first and last plane, per row of tiles of the intermediate image."""
+    T = plan.tile
+    return plan.view_memo("band_work", lambda: np.maximum(plan.me - plan.mf, 0).astype(np.float64)
+                          .reshape(plan.NA // T, T, plan.NB).sum(axis=(1, 2)))
+
+
+def _bands(plan, threads: int, *, rates=None):
+    """Row bands of the intermediate image with about equal work each: the samples of their rays
+    (no skipping, no termination), times ``rates`` (per row of tiles, from :class:`_BandBalance`)."""
     threads = max(1, int(threads))
     T = plan.tile
     nta = plan.NA // T
     if threads == 1 or nta < 2 * threads:
         return [(0, plan.NA)]
-    work = np.maximum(plan.me - plan.mf, 0).astype(np.float64).reshape(nta, T, plan.NB).sum(axis=(1, 2))
+    work = _band_work(plan)
+    if rates is not None:
+        work = work * rates
     total = work.sum()
     if total <= 0:
         return [(0, plan.NA)]
     cum = np.cumsum(work)
     cuts = [0]
     for k in range(1, threads):
-        c = int(np.searchsorted(cum, total * k / threads)) + 1
+        target = total * k / threads
+        c = int(np.searchsorted(cum, target))  # the row of tiles where the work crosses the target
+        # cut after that row or before it, whichever lies nearer the target
+        if c < nta and cum[c] - target <= target - (cum[c - 1] if c > 0 else 0.0):
+            c += 1
         c = min(max(c, cuts[-1] + 1), nta - (threads - k))
         cuts.append(c)
     cuts.append(nta)
     return [(cuts[i] * T, cuts[i + 1] * T) for i in range(threads) if cuts[i + 1] > cuts[i]]
+
+
+def _band_job_work(stats) -> float:
+    """The work a band did, counted (:class:`_BandBalance`): samples composited and resampled, and
+    those composited in compact slabs once more (gathered and scattered by ray groups)."""
+    return float(stats["samples"] + stats["samples_interpolated"] + stats["samples_compact"])
+
+
+#: row bands are cut again where, on the previous render of the view with the same mode, the
+#: bands' work (:meth:`_BandBalance.measured`) lay further than this share from its mean
+BAND_REBALANCE_MIN_SHARE = 0.05
+
+
+class _BandBalance:
+    """Row bands of about equal work for the renders of one view with one mode, learned from the
+    work its earlier renders' bands did.
+
+    The samples of a ray are a poor measure of its work: skipping, early termination and the
+    planes resampled leave some rows with a fraction of their samples' work.  Chest CT, CT-Bone,
+    two bands cut by samples, run one after the other in one process: 23.3 M samples composited
+    and 27.4 M resampled in one band, 20.3 M and 21.8 M in the other, and 0.28-0.38 s of CPU time
+    against 0.20-0.34 s; the first band composited 7.4 M samples in compact slabs, the other 3.3 M.
+
+    The work counted (:func:`_band_job_work`) is what a band composited and resampled, its compact
+    samples twice, not its time: this machine's processes run the same work at speeds a third
+    apart from one render to the next, while the counts are the same every time.  After a render
+    whose bands' work lies further apart than :data:`BAND_REBALANCE_MIN_SHARE`, each band's rows get
+    their rate (work per sample) scaled by the square root of the band's work over its estimate,
+    and the next render cuts by the rates (:func:`_bands`).  A row's work also changes with the cut
+    (the region boxes of a slab), so the cuts could cycle: every cut tried is remembered with its
+    spread, and when the rates lead back to one of them, the best cut tried is kept for good.  So
+    the cut settles after a few renders, and the images stay the same from then on.  What is
+    learned stays with the view's plan in the view cache, per mode and number of bands.
+
+    Cutting bands elsewhere changes which pixels share a region of a slab, and dense and compact
+    regions stop terminated rays at different planes, so pixels that early termination stopped
+    may change, within its bound ``1 - termination``.
+    """
+
+    def __init__(self, plan, mode, kw, n_bands: int):
+        self.plan = plan
+        self.n_bands = int(n_bands)
+        self.store = plan.__dict__.get("_band_rates")
+        self.key = (type(mode).__name__, repr(sorted(mode.describe().items())), bool(kw.get("skipping")),
+                    kw.get("beta"), kw.get("importance") is not None, kw.get("labels") is not None,
+                    kw.get("dense_fraction"), self.n_bands)
+        entry = None if self.store is None else self.store.get(self.key)
+        self.rates = None if entry is None else entry["rates"]
+        self.kept = None if entry is None else entry["kept"]
+        self.tried = {} if entry is None else entry["tried"]
+
+    def bands(self):
+        """The row bands for this render: the cut kept, else cut by the rates learned so far."""
+        if self.kept is not None:
+            return [tuple(b) for b in self.kept]
+        return _bands(self.plan, self.n_bands, rates=self.rates)
+
+    def measured(self, rows, work) -> None:
+        """Learn from the bands ``rows`` ((lo, hi) pixel rows) of a render and the ``work`` each did."""
+        if self.store is None or self.kept is not None or len(rows) < 2:
+            return
+        done = np.asarray(work, np.float64)
+        if not np.all(np.isfinite(done)) or done.min() <= 0:
+            return
+        cut = tuple(tuple(int(x) for x in r) for r in rows)
+        spread = float(np.abs(done - done.mean()).max() / done.mean())
+        tried = dict(self.tried)
+        tried[cut] = spread
+        if spread <= BAND_REBALANCE_MIN_SHARE:
+            self.store[self.key] = {"rates": self.rates, "kept": cut, "tried": tried}
+            return
+        T = self.plan.tile
+        base = _band_work(self.plan)
+        rates = np.ones_like(base) if self.rates is None else self.rates.copy()
+        est = np.array([float((base * rates)[lo // T:hi // T].sum()) for lo, hi in rows])
+        if est.min() <= 0:
+            return
+        # half the correction (in logarithm): the work of a row also changes with the cut
+        scale = np.sqrt((done / est) / (done.sum() / est.sum()))
+        for (lo, hi), f in zip(rows, np.clip(scale, 0.5, 2.0)):
+            rates[lo // T:hi // T] *= f
+        rates /= rates.mean()
+        proposed = tuple(tuple(int(x) for x in r) for r in _bands(self.plan, self.n_bands, rates=rates))
+        kept = min(tried, key=tried.get) if proposed in tried else None
+        self.store[self.key] = {"rates": rates, "kept": kept, "tried": tried}
 
 
 def _slab_ranges(plan, mode, brick: int):
@@ -2754,6 +2863,7 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
                 ctx.labels = lab_plane.reshape(-1).take(rel)
             mode.sample(g["st"], v, length, ctx)
             stats["samples"] += n_valid
+            stats["samples_compact"] += n_valid
     for g in groups:
         for key, a in st_flat.items():
             a[g["pix"]] = g["st"][key]
