@@ -174,3 +174,50 @@ def test_the_final_warp_of_rgba_equals_four_scalar_warps(na, nb, seed):
     np.testing.assert_array_equal(got, want)
     inside = (a >= -1) & (a <= na) & (b >= -1) & (b <= nb)
     assert np.all(got[~inside] == np.float32(0.25))
+
+
+def _bilinear_reference(img, a, b, fill):
+    """Bilinear lookup, pixel by pixel in float64, of ``img`` padded by one pixel of ``fill``."""
+    na, nb = img.shape[:2]
+    pad = np.full((na + 2, nb + 2) + img.shape[2:], fill, np.float64)
+    pad[1:-1, 1:-1] = img
+    out = np.full(a.shape + img.shape[2:], fill, np.float64)
+    for idx in np.ndindex(a.shape):
+        x, y = a[idx], b[idx]
+        if not (-1 <= x <= na and -1 <= y <= nb):  # NaN fails both tests
+            continue
+        x0, y0 = int(np.floor(x)), int(np.floor(y))
+        fx, fy = x - x0, y - y0
+        i0, j0 = x0 + 1, y0 + 1
+        i1, j1 = min(i0 + 1, na + 1), min(j0 + 1, nb + 1)
+        out[idx] = ((1 - fx) * ((1 - fy) * pad[i0, j0] + fy * pad[i0, j1])
+                    + fx * ((1 - fy) * pad[i1, j0] + fy * pad[i1, j1]))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 9), st.integers(1, 9), st.sampled_from([0.0, -1024.0, 3.5]), st.integers(0, 2**31 - 1))
+def test_the_final_warp_is_a_bilinear_lookup_with_fill_beyond_the_edge(na, nb, fill, seed):
+    """The warp's sparse product against a pixel-by-pixel float64 lookup: positions inside, within one
+    pixel of the edge (half fill), outside and NaN, scalar and RGBA images, zero and other fills."""
+    from voxel_voyage.core.render.shearwarp import _Warp
+
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-2.0, na + 1.0, size=(6, 5))
+    b = rng.uniform(-2.0, nb + 1.0, size=(6, 5))
+    a[0, 0], b[0, 0] = np.nan, 1.0
+    a[1, 1], b[1, 1] = float(na), float(nb)  # the last position inside: all fill
+    a[2, 2], b[2, 2] = -1.0, 0.0
+    a[3, 3], b[3, 3] = float(na - 1), float(nb - 1)  # exactly the last pixel
+    warp = _Warp(na, nb, a, b)
+    for img in (rng.uniform(-1000, 2000, (na, nb)).astype(np.float32), rng.random((na, nb, 4)).astype(np.float32)):
+        got = warp(img, np.float32(fill))
+        want = _bilinear_reference(img, a, b, fill)
+        assert got.dtype == np.float32 and got.shape == want.shape
+        scale = max(1.0, float(np.abs(img).max()), abs(fill))
+        np.testing.assert_allclose(got, want, rtol=0, atol=4e-7 * scale)
+        assert np.all(got[0, 0] == np.float32(fill))  # NaN position
+        np.testing.assert_array_equal(got[3, 3], img[na - 1, nb - 1])
+    # a constant image equal to the fill stays the fill (to a float32 rounding of the weights' sum)
+    const = np.full((na, nb), fill, np.float32)
+    np.testing.assert_allclose(warp(const, np.float32(fill)), np.full(a.shape, fill, np.float32), rtol=3e-7)
