@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from _render_helpers import (blob_volume, constant_classifier, ortho_camera, path_lengths_mm, ramp_classifier)
 from voxel_voyage.core.render import Camera, render, view_camera
-from voxel_voyage.core.render.modes import MU_WATER_PER_MM
+from voxel_voyage.core.render.modes import MU_WATER_PER_MM, SampleContext
 from voxel_voyage.core.volume import Volume
 
 ENGINES = ["shearwarp", "raycast"]
@@ -409,7 +409,7 @@ def test_two_threads_give_the_same_image_as_one():
 
 
 # ----------------------------------------------------------------------------- sparse compositing
-class _FixedGradients:
+class _FixedGradients(SampleContext):
     """A sample context with a fixed gradient per sample (flat index), a headlight and a validity mask."""
 
     prev = None
@@ -605,3 +605,58 @@ def test_unshaded_compositing_takes_only_the_opaque_hull_exactly(layout, tf, mas
         assert cand is None  # every sample is looked up in place
     else:
         assert cand is not None and cand.size < v.size
+
+
+@pytest.mark.parametrize("case", ["oblique", "fine step", "compact", "perspective", "twolevel"])
+def test_the_slice_engines_cos_view_shortcut_equals_the_normalised_gradient(monkeypatch, case):
+    """``|n . v|`` straight from the plane differences (parallel rays) against ``_cos_view`` of the
+    gradients and view the same context gives, on every shaded plane of real renders; perspective
+    contexts offer no shortcut and shade through the gradients."""
+    from voxel_voyage.core.render import shearwarp
+    from voxel_voyage.core.render.modes import _cos_view
+
+    shortcut = shearwarp._PlaneContext.cos_view
+    seen = {"calls": 0, "none": 0, "worst": 0.0}
+
+    def checked(self, sel):
+        got = shortcut(self, sel)
+        if got is None:
+            seen["none"] += 1
+            return None
+        want, _ = _cos_view(self.gradient(sel), self.view(sel), need_mag=False)
+        assert got.dtype == np.float32 and got.shape == want.shape
+        assert np.all((got >= 0) & (got <= 1))
+        seen["calls"] += 1
+        seen["worst"] = max(seen["worst"], float(np.abs(got - want).max(initial=0.0)))
+        return got
+
+    monkeypatch.setattr(shearwarp._PlaneContext, "cos_view", checked)
+    vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
+    cls = ramp_classifier(-600, 400, 0.15, shading={"enabled": True})
+    kw = dict(mode="dvr", tf=cls, shading="post", engine="shearwarp", processes=1, step_mm=0.7)
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    if case == "fine step":
+        kw["step_mm"] = 0.25
+    elif case == "compact":
+        kw["dense_fraction"] = 2.0  # every region compact
+    elif case == "perspective":
+        cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48, perspective=True, fov_deg=35)
+    elif case == "twolevel":
+        kw = dict(mode="twolevel", labels=(vol.voxels > 0).astype(np.uint8), engine="shearwarp", processes=1,
+                  objects={1: dict(mode="dvr", tf=cls, shading="post")}, step_mm=0.7)
+    if case == "compact":
+        kw.pop("engine")
+        kw.pop("dense_fraction")
+        from voxel_voyage.core.render.api import build_mode
+        from voxel_voyage.core.render.geometry import clip_region
+
+        mode = build_mode("dvr", classifier=cls, tf=cls, shading="post")
+        shearwarp.shear_warp(vol, cam, mode, step_mm=0.7, region=clip_region(vol), dense_fraction=2.0)
+    else:
+        img = render(vol, camera=cam, **kw).image
+        assert np.all(np.isfinite(img))
+    if case == "perspective":
+        assert seen["none"] > 0 and seen["calls"] == 0
+    else:
+        assert seen["calls"] > 0
+        assert seen["worst"] <= 2e-6

@@ -72,6 +72,12 @@ class SampleContext:
         """Unit vectors from the samples ``sel`` towards the eye, (3,) for all or (3, k), in the gradient's frame."""
         raise NotImplementedError
 
+    def cos_view(self, sel):
+        """``|n . v|`` at the samples ``sel`` ((k,) float32, 0 where the gradient is 0), computed
+        without forming the gradients, or None where the engine offers no such shortcut (then
+        :func:`_cos_view` of :meth:`gradient` and :meth:`view` gives it)."""
+        return None
+
     def depth(self, sel) -> np.ndarray:
         """(k,) distance in mm from the ray origin of the samples ``sel``."""
         raise NotImplementedError
@@ -781,8 +787,9 @@ class Composite(Mode):
 
     def _shade_rows(self, sub, sel, ctx):
         """Gradient effects on the premultiplied rows ``sub`` (k, 4) of the samples ``sel``, in place."""
-        g = ctx.gradient(sel)
+        g = None
         if self._gfac is not None or self.contour_exponent is not None:
+            g = ctx.gradient(sel)
             view = ctx.view(sel)
             c, mag = _cos_view(g, view)
             factor = np.ones(sel.size, np.float32)
@@ -796,7 +803,11 @@ class Composite(Mode):
         if self.shading == "post":
             # premultiplied: (a c)(ka + kd |n.l|) + a ks |n.h|**p
             sp = self.shading_params
-            ndl, _ = _cos_view(g, ctx.view(sel), need_mag=False)
+            ndl = ctx.cos_view(sel) if g is None else None
+            if ndl is None:
+                if g is None:
+                    g = ctx.gradient(sel)
+                ndl, _ = _cos_view(g, ctx.view(sel), need_mag=False)
             diff = ndl * np.float32(sp.diffuse)
             diff += np.float32(sp.ambient)
             _scale_channels(sub, diff, 3)

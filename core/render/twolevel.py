@@ -93,6 +93,9 @@ class _SubContext(SampleContext):
         v = self.p.view(self._full(sub))
         return v
 
+    def cos_view(self, sub):
+        return self.p.cos_view(self._full(sub))
+
     def depth(self, sub):
         return self.p.depth(self._full(sub))
 
