@@ -435,8 +435,9 @@ class _FixedGradients(SampleContext):
 @pytest.mark.parametrize("few_in_hull", [False, True])
 def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw, holes, few_in_hull):
     """Shaded samples are looked up and composited only where they have opacity: the state must be
-    bit for bit what full-plane classification, shading, weighting and summing give, whatever the
-    layout of the state view, and the clear or invalid samples must leave their pixels alone."""
+    what full-plane classification, shading, weighting and summing give (bit for bit, but for the
+    rounding of post-shading's factors folded into the weights), whatever the layout of the state
+    view, and the clear or invalid samples must leave their pixels alone, bit for bit."""
     from voxel_voyage.core.render.api import build_mode
     from voxel_voyage.core.render.modes import _scale_channels
 
@@ -481,7 +482,11 @@ def test_gradient_modes_composite_only_opaque_samples_exactly(layout, kw, holes,
     _scale_channels(s, wgt)
     ref += s
     mode.sample({"rgba": acc}, v, length, ctx)
-    np.testing.assert_array_equal(acc, ref)
+    if kw.get("shading") == "post" and not kw.get("gradient_modulation"):
+        # shading and the transmittance scale the rows in the same passes (another float32 rounding)
+        np.testing.assert_allclose(acc, ref, rtol=4e-7, atol=6e-8)
+    else:
+        np.testing.assert_array_equal(acc, ref)
     untouched = ~valid | (cls.alpha_at(float(length)).take(mode._post_index(v), mode="clip") <= 0)
     assert np.any(untouched) and np.any(~untouched)
     np.testing.assert_array_equal(acc[untouched], before[untouched])

@@ -203,9 +203,11 @@ def _values_at(x, sel):
     return x.reshape(-1).take(sel)
 
 
-def _composite_rows(acc, sel, rows) -> None:
+def _composite_rows(acc, sel, rows, weigh=None) -> None:
     """Front-to-back *over* of premultiplied ``rows`` (k, 4) into the pixels ``sel`` of ``acc``, in place:
-    ``acc[p] += rows * (1 - acc[p].alpha)`` (``rows`` is scaled in place)."""
+    ``acc[p] += rows * (1 - acc[p].alpha)`` (``rows`` is scaled in place).  ``weigh(rows, trans)``,
+    where given, scales the rows by the transmittance ``trans`` itself (and may change them otherwise
+    on the way: shading folds its factors into the same passes)."""
     hit = _pixel_rows(acc, sel)
     if hit is None:
         at = np.unravel_index(sel, acc.shape[:-1])
@@ -213,7 +215,11 @@ def _composite_rows(acc, sel, rows) -> None:
     else:
         flat, idx = hit
         cur = _take_rows(flat, idx)
-    _scale_channels(rows, np.subtract(np.float32(1.0), cur[:, 3]))
+    trans = np.subtract(np.float32(1.0), cur[:, 3])
+    if weigh is None:
+        _scale_channels(rows, trans)
+    else:
+        weigh(rows, trans)
     cur += rows
     if hit is None:
         acc[at] = cur
@@ -740,6 +746,10 @@ class Composite(Mode):
         if sel.size == 0:
             return
         sub = _take_rows(cls.rgba_at(length), idx, "clip")
+        if self.shading == "post" and self._gfac is None and self.contour_exponent is None:
+            # the shading factors and the transmittance scale each channel in one pass
+            _composite_rows(acc, sel, sub, lambda rows, trans: self._shade_rows(rows, sel, ctx, trans))
+            return
         self._shade_rows(sub, sel, ctx)
         _composite_rows(acc, sel, sub)
 
@@ -785,8 +795,10 @@ class Composite(Mode):
         _put_rows(flat, sel, sub)
         return s
 
-    def _shade_rows(self, sub, sel, ctx):
-        """Gradient effects on the premultiplied rows ``sub`` (k, 4) of the samples ``sel``, in place."""
+    def _shade_rows(self, sub, sel, ctx, trans=None):
+        """Gradient effects on the premultiplied rows ``sub`` (k, 4) of the samples ``sel``, in place;
+        with ``trans`` (k,) the rows are scaled by it as well (post-shading only: 7 passes over the
+        rows' channels instead of 10)."""
         g = None
         if self._gfac is not None or self.contour_exponent is not None:
             g = ctx.gradient(sel)
@@ -810,14 +822,23 @@ class Composite(Mode):
                 ndl, _ = _cos_view(g, ctx.view(sel), need_mag=False)
             diff = ndl * np.float32(sp.diffuse)
             diff += np.float32(sp.ambient)
+            if trans is not None:
+                diff *= trans
             _scale_channels(sub, diff, 3)
             if sp.specular > 0:
                 spec = _ipow(ndl, sp.specular_power)
                 spec *= np.float32(sp.specular)
                 spec *= sub[:, 3]
+                if trans is not None:
+                    spec *= trans
                 for c in range(3):
                     ch = sub[:, c]
                     ch += spec
+            if trans is not None:
+                ch = sub[:, 3]
+                ch *= trans
+        elif trans is not None:
+            _scale_channels(sub, trans)
 
 
 class Isosurface(Mode):
