@@ -3,9 +3,21 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from voxel_voyage.core.render import Camera, make_classifier
+from voxel_voyage.core.render import Camera, make_classifier, parallel, shearwarp
 from voxel_voyage.core.volume import Volume
+
+#: tests that fork worker processes
+needs_fork = pytest.mark.skipif(not parallel.fork_available(), reason="forked workers need Linux (os.fork)")
+
+
+@pytest.fixture()
+def empty_view_cache():
+    """No cached views before the test, and none left after it."""
+    shearwarp.clear_view_cache()
+    yield
+    shearwarp.clear_view_cache()
 
 
 def blob_volume(n=(32, 32, 28), spacing=(1.0, 1.2, 1.5), *, dtype=np.int16, peak=500.0, sigma_mm=9.0,

@@ -15,13 +15,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from _render_helpers import blob_volume, ramp_classifier
+from _render_helpers import blob_volume, empty_view_cache, needs_fork, ramp_classifier  # noqa: F401 (fixture)
 from voxel_voyage.core.errors import ValidationError
 from voxel_voyage.core.render import Importance, render, view_camera
 from voxel_voyage.core.render import parallel
 from voxel_voyage.core.small_linalg import inv3, rows_dot, rows_times
 
-needs_fork = pytest.mark.skipif(not parallel.fork_available(), reason="forked workers need Linux (os.fork)")
+# Each test starts without cached views: a view rendered before in more than one band would bring
+# the band cut it learned (shearwarp._BandBalance), which may stop terminated rays elsewhere
+pytestmark = pytest.mark.usefixtures("empty_view_cache")
 
 
 @pytest.fixture(scope="module")

@@ -10,19 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _render_helpers import blob_volume, ramp_classifier
+from _render_helpers import blob_volume, empty_view_cache, needs_fork, ramp_classifier  # noqa: F401 (fixture)
 from voxel_voyage.core.render import render, view_camera
 from voxel_voyage.core.render import shearwarp
 from voxel_voyage.core.volume import Volume
 
-needs_fork = pytest.mark.skipif(not shearwarp.parallel.fork_available(), reason="forked workers need Linux")
-
-
-@pytest.fixture(autouse=True)
-def _empty_cache():
-    shearwarp.clear_view_cache()
-    yield
-    shearwarp.clear_view_cache()
+pytestmark = pytest.mark.usefixtures("empty_view_cache")
 
 
 def _fresh(vol, **kw):

@@ -1254,7 +1254,9 @@ class _PlaneContext(SampleContext):
         s2 = float(sc[2]) / float(np.float32(plan.sigma * plan.dp))
         # g = (ca sc0 da, cb sc1 db, s2 (cm dm - ca dudm da - cb dvdm db)), as _frame_gradient forms it
         gx, gy = np.float32(ca * sc[0]), np.float32(cb * sc[1])
-        zm, za, zb = np.float32(float(cm) * s2), np.float32(ca * float(plan.dudm) * s2), np.float32(cb * float(plan.dvdm) * s2)
+        zm = np.float32(float(cm) * s2)
+        za = np.float32(ca * float(plan.dudm) * s2)
+        zb = np.float32(cb * float(plan.dvdm) * s2)
         dot = da * np.float32(gx * v[0] - za * v[2])
         t = db * np.float32(gy * v[1] - zb * v[2])
         dot += t
@@ -1517,9 +1519,10 @@ class _Warp:
         # (up to) four intermediate pixels.  Beyond the image's edge, within one pixel, a neighbour
         # reads the fill value: its weight goes to ``pad_weight`` (times the fill, added after the
         # product), and pixels outside are the fill.  Against the four 16-byte gathers and lerps
-        # of every final pixel it replaces: 3.1-3.6 ms instead of 10.7-12.2 ms for the chest CT's
-        # 512^2 oblique RGBA, 2.1 instead of 2.9 ms for a scalar image, with less memory for the
-        # view cache (int32 columns and float32 weights of the neighbours that exist only).
+        # of every final pixel it replaces, for the chest CT's 512^2 oblique RGBA: 1.9 instead of
+        # 7.7 ms warm, 4-6 instead of 15-24 ms inside a render (after the workers, on the wall
+        # time); 1.1 instead of 1.9 ms for a scalar image; and less memory for the view cache
+        # (int32 columns and float32 weights of the neighbours that exist only).
         # (NaN compares false, so non-finite positions fall outside as well)
         inside = ((a >= -1) & (a <= na) & (b >= -1) & (b <= nb)).reshape(-1)
         a = np.where(inside, a.reshape(-1), 0.0)
@@ -2038,7 +2041,8 @@ class _BandBalance:
         T = self.plan.tile
         base = _band_work(self.plan)
         rates = np.ones_like(base) if self.rates is None else self.rates.copy()
-        est = np.array([float((base * rates)[lo // T:hi // T].sum()) for lo, hi in rows])
+        weighted = base * rates
+        est = np.array([float(weighted[lo // T:hi // T].sum()) for lo, hi in rows])
         if est.min() <= 0:
             return
         # half the correction (in logarithm): the work of a row also changes with the cut
