@@ -837,8 +837,6 @@ class Composite(Mode):
             if trans is not None:
                 ch = sub[:, 3]
                 ch *= trans
-        elif trans is not None:
-            _scale_channels(sub, trans)
 
 
 class Isosurface(Mode):
