@@ -257,7 +257,10 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
         compositing where few bricks lie behind what surely stops the rays, and one row band each
         otherwise (see :mod:`.parallel`); None: automatic, up to :data:`~.parallel.AUTO_MAX_PROCESSES` on large
         renders where forking is safe (Linux, outside Blender), else 1.  Where the platform cannot
-        fork, a number above 1 renders in one process (``stats["processes"]`` says what ran).
+        fork, a number above 1 renders in one process (``stats["processes"]`` says what ran).  The
+        workers are kept for the next renders of the same volume object (``stats["kept_workers"]``;
+        :func:`.parallel.run_tasks`, :func:`.parallel.shutdown_workers`); they see the volume as it
+        was when they were forked, so change its voxels by assigning a new array, not in place.
     window : (level, width) for :meth:`RenderResult.to_uint8` (default: the preset's)
     progress : callable(fraction, message)
     """

@@ -13,22 +13,39 @@ children's results travel: arrays through anonymous shared mappings made before 
 :func:`fork_available` says where this is offered: Linux only (macOS system frameworks are not
 fork-safe).  :func:`choose_processes` does not fork automatically inside Blender, whose process
 runs native threads of its own.
+
+Kept workers (:func:`run_tasks`): renders of the same volume in a row reuse the workers forked for
+the first of them, so that neither process pays for the fork again, nor for the copy-on-write faults
+of the pages both write after it (chest CT, composite, emulated: median of the pairs' times 0.86-0.93
+of a fork per render).  A task then travels as a pickle over a socket: the volume by reference (the
+worker has it from the fork), shared arrays by their memory file and offset, file descriptors
+beside the message, everything else by value.
 """
 
 from __future__ import annotations
 
+import atexit
+import functools
+import gc
+import io
 import mmap
 import os
 import pickle
+import select
 import signal
+import socket
+import struct
 import sys
+import threading
 import traceback
+import weakref
 
 import numpy as np
 
-__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "WorkQueue", "StealingRanges",
-           "WorkerError",
-           "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES"]
+__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "run_tasks", "WorkQueue",
+           "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
+           "shutdown_workers", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS", "KEEP_WORKERS_IN_BLENDER",
+           "PORTABLE_MAX_ARRAY_MB"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
 #: shrink with it: on the bench machine one of two bands cost 0.6-0.7x the whole image)
@@ -71,12 +88,57 @@ def choose_processes(requested, samples: int) -> int:
     return n if (n == 1 or fork_available()) else 1
 
 
+#: the memory file behind each live :func:`shared_empty` mapping: id(mmap) -> (fd, size, address)
+_REGIONS: dict = {}
+
+
+def _forget_region(key: int, fd: int) -> None:
+    _REGIONS.pop(key, None)
+    os.close(fd)
+
+
 def shared_empty(shape, dtype=np.float32) -> np.ndarray:
-    """An uninitialised array in an anonymous shared mapping: a forked child's writes reach the parent."""
+    """An uninitialised array in shared memory: a forked child's writes reach the parent.
+
+    Where the platform has ``memfd_create`` (Linux) the memory is an anonymous memory file, so that
+    a kept worker forked before the array was made can map it too (:func:`run_tasks` sends the file
+    with the task); elsewhere an anonymous shared mapping.
+    """
     dtype = np.dtype(dtype)
-    n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    buf = mmap.mmap(-1, max(n, 1), flags=mmap.MAP_SHARED | mmap.MAP_ANONYMOUS)
-    return np.frombuffer(buf, dtype=dtype, count=int(np.prod(shape, dtype=np.int64))).reshape(shape)
+    count = int(np.prod(shape, dtype=np.int64))
+    n = max(count * dtype.itemsize, 1)
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("voxelvoyage-shared", getattr(os, "MFD_CLOEXEC", 0))
+        try:
+            os.ftruncate(fd, n)
+            buf = mmap.mmap(fd, n, flags=mmap.MAP_SHARED)
+        except BaseException:
+            os.close(fd)
+            raise
+        addr = np.frombuffer(buf, dtype=np.uint8, count=1).ctypes.data
+        _REGIONS[id(buf)] = (fd, n, addr)
+        weakref.finalize(buf, _forget_region, id(buf), fd)
+    else:  # pragma: no cover - platforms without memory files
+        buf = mmap.mmap(-1, n, flags=mmap.MAP_SHARED | mmap.MAP_ANONYMOUS)
+    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape)
+
+
+def _region_of(arr: np.ndarray):
+    """(fd, size, address) of the :func:`shared_empty` memory file that holds ``arr``, or None."""
+    base = arr
+    while isinstance(base, np.ndarray):
+        base = base.base
+    if isinstance(base, memoryview):
+        base = base.obj
+    if isinstance(base, mmap.mmap):
+        return _REGIONS.get(id(base))
+    return None
+
+
+#: held while a process holds a pipe or socket end that the children forked next must not inherit
+#: (renders from several threads: a kept worker that inherited another render's write end would keep
+#: that render's reader from ever seeing its end)
+_FORK_LOCK = threading.Lock()
 
 
 class _ClosedOnExit:
@@ -95,7 +157,8 @@ class WorkQueue(_ClosedOnExit):
 
     The numbers are written into a pipe before the fork and its write end is closed, so every
     :meth:`take` is one 4-byte read (pipe reads that small are atomic: no task is taken twice or
-    torn), and an empty pipe reads as the end, never blocks.  A worker that finishes early takes
+    torn), and an empty pipe reads as the end, never blocks (the read end does not block either:
+    a process forked by another thread while the write end was open would hold it open).  A worker that finishes early takes
     more tasks, which evens out workers that run at different speeds.  Use as a context manager
     (or call :meth:`close`) in the process that made it; children exit without closing.
     """
@@ -107,19 +170,24 @@ class WorkQueue(_ClosedOnExit):
         payload = tasks.tobytes()
         if len(payload) > 65536:
             raise ValueError(f"at most {65536 // self._ITEM} tasks fit in one queue, got {tasks.size}")
-        self._rfd, wfd = os.pipe()
-        try:
-            written = 0
-            while written < len(payload):
-                written += os.write(wfd, payload[written:])
-        finally:
-            os.close(wfd)
+        with _FORK_LOCK:  # no fork of another thread's render may inherit the write end
+            self._rfd, wfd = os.pipe()
+            try:
+                written = 0
+                while written < len(payload):
+                    written += os.write(wfd, payload[written:])
+            finally:
+                os.close(wfd)
+        os.set_blocking(self._rfd, False)
 
     def take(self):
         """The next task number, or None when every task has been taken."""
         if self._rfd is None:
             return None
-        data = os.read(self._rfd, self._ITEM)
+        try:
+            data = os.read(self._rfd, self._ITEM)
+        except BlockingIOError:  # empty: every number was in the pipe before anyone read
+            return None
         if not data:
             return None
         if len(data) != self._ITEM:  # pragma: no cover - cannot happen with whole-item reads
@@ -135,8 +203,23 @@ class WorkQueue(_ClosedOnExit):
 
     def close(self):
         if self._rfd is not None:
-            os.close(self._rfd)
+            if getattr(self, "_owned", True):
+                os.close(self._rfd)
             self._rfd = None
+
+    def __reduce__(self):
+        # to a kept worker (run_tasks): the read end travels beside the task
+        if self._rfd is None:
+            raise ValueError("a closed work queue cannot be sent to a worker")
+        return (_attached_queue, (SharedFd(self._rfd),))
+
+
+def _attached_queue(fd: "SharedFd") -> WorkQueue:
+    """A kept worker's handle on a :class:`WorkQueue` (the descriptor belongs to the task's message)."""
+    queue = WorkQueue.__new__(WorkQueue)
+    queue._rfd = fd.fd
+    queue._owned = False
+    return queue
 
 
 class StealingRanges(_ClosedOnExit):
@@ -168,12 +251,19 @@ class StealingRanges(_ClosedOnExit):
             self._tab[r] = (lo, hi, lo)
         self._count[0] = len(bounds)
         self._file = tempfile.TemporaryFile()
+        self._lock_fd = self._file.fileno()
+
+    def __reduce__(self):
+        # to a kept worker (run_tasks): the table travels as shared memory, the lock file beside the task
+        if self._file is None:
+            raise ValueError("closed stealing ranges cannot be sent to a worker")
+        return (_attached_ranges, (self._tab, self._count, SharedFd(self._lock_fd)))
 
     def _lock(self):
-        self._fcntl.lockf(self._file.fileno(), self._fcntl.LOCK_EX)
+        self._fcntl.lockf(self._lock_fd, self._fcntl.LOCK_EX)
 
     def _unlock(self):
-        self._fcntl.lockf(self._file.fileno(), self._fcntl.LOCK_UN)
+        self._fcntl.lockf(self._lock_fd, self._fcntl.LOCK_UN)
 
     @property
     def n_ranges(self) -> int:
@@ -218,6 +308,18 @@ class StealingRanges(_ClosedOnExit):
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+def _attached_ranges(tab, count, fd: "SharedFd") -> StealingRanges:
+    """A kept worker's handle on :class:`StealingRanges` (the lock file belongs to the task's message)."""
+    import fcntl
+
+    ranges = StealingRanges.__new__(StealingRanges)
+    ranges._fcntl = fcntl
+    ranges._tab, ranges._count = tab, count
+    ranges._file = None
+    ranges._lock_fd = fd.fd
+    return ranges
 
 
 def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked child (coverage does not follow)
@@ -313,18 +415,19 @@ def run_forked(jobs, *, info: dict | None = None):
             if local:
                 local.append(n)
                 continue
-            rfd, wfd = os.pipe()
-            try:
-                pid = os.fork()
-            except OSError:
-                os.close(rfd)
+            with _FORK_LOCK:
+                rfd, wfd = os.pipe()
+                try:
+                    pid = os.fork()
+                except OSError:
+                    os.close(rfd)
+                    os.close(wfd)
+                    local.append(n)
+                    continue
+                if pid == 0:  # pragma: no cover - child
+                    os.close(rfd)
+                    _child(job, wfd)
                 os.close(wfd)
-                local.append(n)
-                continue
-            if pid == 0:  # pragma: no cover - child
-                os.close(rfd)
-                _child(job, wfd)
-            os.close(wfd)
             children.append((n, pid, rfd))
         if info is not None:
             info["forked"] = len(children)
@@ -342,6 +445,474 @@ def run_forked(jobs, *, info: dict | None = None):
             results[n] = _collect(pid, rfd, kill=False)
         except WorkerError as exc:  # reap every child before raising the first failure
             error = error or exc
+    if error is not None:
+        raise error
+    return results
+
+
+# ----------------------------------------------------------------------------- kept workers
+
+#: keep the workers forked for a render alive for the next renders of the same volume
+#: (:func:`run_tasks`; False: fork for every render)
+KEEP_WORKERS = True
+#: keep workers inside Blender too (off: its process runs native threads of its own, and an explicit
+#: ``processes`` there forks for each render)
+KEEP_WORKERS_IN_BLENDER = False
+#: a task's arrays that are not in shared memory travel by value up to this size (larger: the render
+#: forks instead, e.g. a label volume)
+PORTABLE_MAX_ARRAY_MB = 16
+
+
+class NotPortable(Exception):
+    """A task cannot travel to a kept worker (an unpicklable or too large argument): fork instead."""
+
+
+class SharedFd:
+    """A file descriptor that travels with a task to a kept worker, beside its message (in the worker
+    it is the worker's own descriptor, valid while the task runs)."""
+
+    __slots__ = ("fd",)
+
+    def __init__(self, fd: int):
+        self.fd = int(fd)
+
+
+class _TaskPickler(pickle.Pickler):
+    """Pickles a task for a kept worker: ``context`` by reference, shared arrays by memory file and
+    offset, :class:`SharedFd` by descriptor (collected in :attr:`fds`), objects with a
+    ``_portable_ref()`` method as the call that makes them again in the worker."""
+
+    def __init__(self, file, context):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.context = context
+        self.fds = []
+        self._fd_index = {}
+
+    def _fd(self, fd: int) -> int:
+        k = self._fd_index.get(fd)
+        if k is None:
+            k = self._fd_index[fd] = len(self.fds)
+            self.fds.append(fd)
+        return k
+
+    def persistent_id(self, obj):
+        if obj is self.context:
+            return ("ctx",)
+        if isinstance(obj, SharedFd):
+            return ("fd", self._fd(obj.fd))
+        if isinstance(obj, np.ndarray):
+            region = _region_of(obj)
+            if region is not None:
+                fd, size, addr = region
+                offset = int(obj.__array_interface__["data"][0]) - addr
+                return ("shm", self._fd(fd), size, offset, obj.shape, obj.strides, obj.dtype.str)
+            if obj.nbytes > PORTABLE_MAX_ARRAY_MB * 2 ** 20:
+                raise NotPortable(f"an array of {obj.nbytes / 2 ** 20:.0f} MB is not in shared memory")
+            return None
+        ref = getattr(obj, "_portable_ref", None)
+        if ref is not None and not isinstance(obj, type):
+            fn, args = ref()
+            return ("ref", fn, args)
+        return None
+
+
+class _TaskUnpickler(pickle.Unpickler):
+    def __init__(self, file, context, fds):
+        super().__init__(file)
+        self.context = context
+        self.fds = fds
+        self._maps = {}
+
+    def persistent_load(self, pid):
+        kind = pid[0]
+        if kind == "ctx":
+            return self.context
+        if kind == "fd":
+            return SharedFd(self.fds[pid[1]])
+        if kind == "shm":
+            _, k, size, offset, shape, strides, dtype = pid
+            buf = self._maps.get(k)
+            if buf is None:
+                buf = self._maps[k] = mmap.mmap(self.fds[k], size, flags=mmap.MAP_SHARED)
+            return np.ndarray(shape, dtype=np.dtype(dtype), buffer=buf, offset=offset, strides=strides)
+        if kind == "ref":
+            return pid[1](self.context, *pid[2])
+        raise pickle.UnpicklingError(f"unknown reference {kind!r} in a task")
+
+
+def _pack_task(fn, args, context):
+    """(message, fds) of one task for a kept worker; raises :class:`NotPortable`."""
+    out = io.BytesIO()
+    pickler = _TaskPickler(out, context)
+    try:
+        pickler.dump((fn, tuple(args)))
+    except NotPortable:
+        raise
+    except (pickle.PicklingError, TypeError, AttributeError) as exc:  # e.g. a lambda in a mode
+        raise NotPortable(f"{type(exc).__name__}: {exc}") from None
+    return out.getvalue(), list(pickler.fds)
+
+
+_HEADER = struct.Struct("<Q")
+#: SCM_RIGHTS carries at most this many descriptors per message (Linux: 253)
+_MAX_FDS = 250
+
+
+def _send_message(sock, data: bytes, fds=()) -> None:
+    fds = list(fds)
+    if len(fds) > _MAX_FDS:
+        raise NotPortable(f"a task with {len(fds)} shared files (at most {_MAX_FDS})")
+    header = _HEADER.pack(len(data))
+    if fds:
+        sent = socket.send_fds(sock, [header], fds)
+        if sent < len(header):
+            sock.sendall(header[sent:])
+    else:
+        sock.sendall(header)
+    sock.sendall(data)
+
+
+def _recv_exact(sock, n: int, buf: bytearray) -> bool:
+    while len(buf) < n:
+        chunk = sock.recv(min(n - len(buf), 1 << 20))
+        if not chunk:
+            return False
+        buf += chunk
+    return True
+
+
+def _recv_message(sock, *, with_fds: bool):
+    """(data, fds) of one message, or None where the other end closed the socket."""
+    fds = []
+    head = bytearray()
+    if with_fds:
+        data, fds, flags, _ = socket.recv_fds(sock, _HEADER.size, _MAX_FDS)
+        if flags & getattr(socket, "MSG_CTRUNC", 0):
+            for fd in fds:
+                os.close(fd)
+            raise WorkerError("a task's descriptors were cut short")
+        if not data:
+            return None
+        head += data
+    try:
+        if not _recv_exact(sock, _HEADER.size, head):
+            raise EOFError
+        (n,) = _HEADER.unpack(bytes(head))
+        body = bytearray()
+        if not _recv_exact(sock, n, body):
+            raise EOFError
+    except EOFError:
+        for fd in fds:
+            os.close(fd)
+        return None
+    return bytes(body), fds
+
+
+def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs in the kept worker
+    """A kept worker's loop: run each task that arrives and send back its value or its error; return
+    when the parent closes the socket or is gone."""
+    while True:
+        ready, _, _ = select.select([sock], [], [], 2.0)
+        if not ready:
+            if os.getppid() != parent_pid:
+                return
+            continue
+        msg = _recv_message(sock, with_fds=True)
+        if msg is None:
+            return
+        data, fds = msg
+        try:
+            try:
+                fn, args = _TaskUnpickler(io.BytesIO(data), context, fds).load()
+                fn = functools.partial(fn, *args)
+                del args
+                reply = ("ok", fn())
+            except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
+                reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
+            fn = None
+            payload = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException as exc:  # noqa: BLE001 - e.g. a value that does not pickle
+            payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        finally:
+            for fd in fds:
+                os.close(fd)
+        _send_message(sock, payload)
+
+
+class _WorkerLost(WorkerError):
+    """A worker process ended without replying (killed, or its loop failed)."""
+
+
+class _KeptWorkers:
+    """Worker processes forked once for a context (a volume) that serve tasks until closed."""
+
+    def __init__(self, context, n: int, epoch: int, key=None, arrays=()):
+        self.context_ref = weakref.ref(context)
+        self.array_refs = [weakref.ref(a) for a in arrays]
+        self.key = key
+        self.n = int(n)
+        self.epoch = epoch
+        self.parent_pid = os.getpid()
+        self.workers = []  # (pid, socket) of each worker
+        self.tasks_served = 0
+        self._finalizer = None
+        try:
+            for _ in range(self.n):
+                self._fork_one(context)
+        except BaseException:
+            self.close(kill=True)
+            raise
+        self._finalizer = weakref.finalize(context, _drop_workers_of, self)
+
+    def _fork_one(self, context) -> None:
+        with _FORK_LOCK:
+            mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                pid = os.fork()
+            except BaseException:
+                mine.close()
+                theirs.close()
+                raise
+            if pid != 0:
+                theirs.close()
+        if pid == 0:  # pragma: no cover - the kept worker
+            status = 0
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles ^C and stops us
+                # the collector would otherwise write into every inherited object's header, copying
+                # the parent's pages one by one
+                gc.freeze()
+                mine.close()
+                for _, other in self.workers:
+                    other.close()
+                _serve(theirs, context, self.parent_pid)
+            except BaseException:  # noqa: BLE001 - nothing to report to: the parent sees the socket close
+                status = 1
+            finally:
+                os._exit(status)
+        self.workers.append((pid, mine))
+
+    def fits(self, context, n: int, key, arrays) -> bool:
+        """Whether these workers hold ``context`` as it is now (same object, same ``key``, the same
+        ``arrays`` objects), are ``n``, were forked by this process after the last invalidation, and live."""
+        return (self.context_ref() is context and self.n == n and self.epoch == _EPOCH and self.key == key
+                and len(self.array_refs) == len(arrays)
+                and all(ref() is a for ref, a in zip(self.array_refs, arrays))
+                and self.parent_pid == os.getpid() and self.alive())
+
+    def alive(self) -> bool:
+        for pid, _ in self.workers:
+            try:
+                done, _ = os.waitpid(pid, os.WNOHANG)
+            except ChildProcessError:
+                return False
+            if done:
+                return False
+        return True
+
+    def close(self, *, kill: bool = False) -> None:
+        """Stop the workers (closing their sockets ends their loops; ``kill``: SIGKILL first) and reap them."""
+        if self._finalizer is not None:
+            self._finalizer.detach()
+            self._finalizer = None
+        workers, self.workers = self.workers, []
+        if os.getpid() != self.parent_pid:  # a forked copy of this object: the workers are not ours
+            for _, sock in workers:
+                sock.close()
+            return
+        for pid, sock in workers:
+            if kill:
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+            sock.close()
+        for pid, _ in workers:
+            try:
+                os.waitpid(pid, 0)
+            except ChildProcessError:
+                pass
+
+
+_KEPT = None  # the one set of kept workers, or None
+_KEPT_LOCK = threading.Lock()  # held while a render uses them (another thread's render forks instead)
+_EPOCH = 0  # bumped by invalidate_workers(): workers forked before see stale caches
+
+
+def _drop_workers_of(workers: _KeptWorkers) -> None:
+    """The context (volume) of ``workers`` is gone: stop them, so its memory goes too."""
+    global _KEPT
+    if _KEPT is workers:
+        _KEPT = None
+    workers.close()
+
+
+def _forget_in_child() -> None:
+    """In any forked child: the kept workers belong to the parent (close only our copies of their
+    sockets), and the locks another thread of the parent held are not held here."""
+    global _KEPT, _KEPT_LOCK, _FORK_LOCK
+    kept, _KEPT = _KEPT, None
+    _KEPT_LOCK = threading.Lock()
+    _FORK_LOCK = threading.Lock()
+    if kept is not None:
+        kept.close()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_in_child)
+
+
+def kept_workers() -> dict:
+    """What the kept workers are: ``{"workers": n, "pids": [...], "tasks_served": k}`` (n = 0: none)."""
+    kept = _KEPT
+    if kept is None or not kept.workers:
+        return {"workers": 0, "pids": [], "tasks_served": 0}
+    return {"workers": len(kept.workers), "pids": [pid for pid, _ in kept.workers], "tasks_served": kept.tasks_served}
+
+
+def invalidate_workers() -> None:
+    """Caches the workers should share have changed (a kept slab-order copy made or dropped, the view
+    cache cleared): stop the kept workers, and fork afresh for the next render that needs them."""
+    global _EPOCH, _KEPT
+    _EPOCH += 1
+    if _KEPT is not None and _KEPT_LOCK.acquire(blocking=False):
+        try:
+            kept, _KEPT = _KEPT, None
+            if kept is not None:
+                kept.close()
+        finally:
+            _KEPT_LOCK.release()
+
+
+def shutdown_workers() -> None:
+    """Stop the kept workers now (they also stop when their volume is freed and when this process exits)."""
+    global _KEPT
+    with _KEPT_LOCK:
+        kept, _KEPT = _KEPT, None
+        if kept is not None:
+            kept.close()
+
+
+atexit.register(shutdown_workers)
+
+
+def _keeping_allowed() -> bool:
+    return (KEEP_WORKERS and fork_available() and hasattr(os, "memfd_create") and hasattr(socket, "send_fds")
+            and ("bpy" not in sys.modules or KEEP_WORKERS_IN_BLENDER))
+
+
+def _workers_for(context, n: int, key, arrays):
+    """(workers, forked now): the kept workers for ``context``, forked now where there are none that
+    fit (call with the lock held)."""
+    global _KEPT
+    kept = _KEPT
+    if kept is not None and not kept.fits(context, n, key, arrays):
+        _KEPT = None
+        kept.close(kill=True)  # idle (the lock is held): nothing of theirs is lost
+        kept = None
+    if kept is not None:
+        return kept, False
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)  # see run_forked
+    kept = _KEPT = _KeptWorkers(context, n, _EPOCH, key, arrays)
+    return kept, True
+
+
+def _collect_reply(pid: int, sock):
+    msg = _recv_message(sock, with_fds=False)
+    if msg is None:
+        try:
+            _, status = os.waitpid(pid, 0)
+        except ChildProcessError:
+            status = None
+        if status is not None and os.WIFSIGNALED(status):
+            raise _WorkerLost(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
+        raise _WorkerLost(f"render worker process {pid} ended without a reply")
+    reply = pickle.loads(msg[0])
+    if reply[0] == "ok":
+        return reply[1]
+    raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
+
+
+def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info: dict | None = None):
+    """Run ``(fn, args)`` tasks at once: the first here, each other one in a worker process.
+
+    With a ``context`` (the volume every task reads), the workers are kept (:data:`KEEP_WORKERS`):
+    forked by the first render that needs them and reused by the next ones with the same context
+    object, an equal ``context_key`` (e.g. its geometry) and the same ``context_arrays`` objects
+    (e.g. its voxels; compared by identity), each task sent to its worker pickled (see
+    :class:`_TaskPickler`; ``fn`` must be a module-level function).  The workers see the context as
+    it was when they were forked: like the caches of a volume's bricks, this assumes that its
+    arrays are not changed in place.  Where a task cannot travel (:class:`NotPortable`), where another thread's render
+    holds the kept workers, inside Blender or without a context, every task but the first runs in a
+    child forked for it (:func:`run_forked`).  Returns the values in order; a worker's exception is
+    raised here as :class:`WorkerError` with its traceback; if the first task raises, the workers are
+    killed and reaped before the exception propagates.
+
+    ``info`` (a dict) gets ``forked`` (workers that ran a task), ``kept`` (of them, kept workers),
+    ``new_workers`` (True where they were forked for this call) and, where a task could not travel,
+    ``not_portable`` (why).
+    """
+    global _KEPT
+    tasks = [(fn, tuple(args)) for fn, args in tasks]
+    if info is not None:
+        info.update(forked=0, kept=0, new_workers=False)
+    if len(tasks) > 1 and context is not None and _keeping_allowed() and _KEPT_LOCK.acquire(blocking=False):
+        try:
+            try:
+                packed = [_pack_task(fn, args, context) for fn, args in tasks[1:]]
+            except NotPortable as exc:
+                packed = None
+                if info is not None:
+                    info["not_portable"] = str(exc)
+            if packed is not None:
+                return _run_kept(tasks, packed, context, context_key, tuple(context_arrays), info)
+        finally:
+            _KEPT_LOCK.release()
+    return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+
+
+def _run_kept(tasks, packed, context, key, arrays, info):
+    global _KEPT
+    try:
+        kept, new = _workers_for(context, len(packed), key, arrays)
+    except OSError:  # no memory or process slots for the workers: fork per task (which copes with that)
+        return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+    try:
+        for (_, sock), (data, fds) in zip(kept.workers, packed):
+            _send_message(sock, data, fds)
+    except OSError:  # a worker went away before its task: none has run, so fork per task instead
+        _KEPT = None
+        kept.close(kill=True)
+        return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+    if info is not None:
+        info.update(forked=len(packed), kept=len(packed), new_workers=new)
+    try:
+        fn, args = tasks[0]
+        results = [fn(*args)]
+    except BaseException:
+        _KEPT = None
+        kept.close(kill=True)
+        raise
+    error = None
+    lost = False
+    for pid, sock in kept.workers:
+        try:
+            results.append(_collect_reply(pid, sock))
+        except WorkerError as exc:  # collect every reply before raising the first failure
+            error = error or exc
+            results.append(None)
+            lost = lost or isinstance(exc, _WorkerLost)
+        except BaseException:  # e.g. ^C while waiting: the workers' state is unknown
+            _KEPT = None
+            kept.close(kill=True)
+            raise
+    kept.tasks_served += len(packed)
+    if lost:  # a worker died: the others are not worth keeping either
+        _KEPT = None
+        kept.close(kill=True)
     if error is not None:
         raise error
     return results

@@ -21,6 +21,7 @@ import weakref
 import numpy as np
 
 from ..small_linalg import rows_times
+from . import parallel
 
 __all__ = ["sample_points", "gradient_points", "extract_block", "fastest_axis", "INTERPOLATIONS",
            "slab_order_volume", "kept_slab_volume", "clear_slab_cache", "SLAB_CACHE_MAX_MB",
@@ -221,7 +222,9 @@ def slab_order_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
         arr = np.ascontiguousarray(np.moveaxis(vox, order, [0, 1, 2]), dtype=np.float32)
         arr.setflags(write=False)
         _SLAB_KEPT.update(key=key, ref=weakref.ref(vox), array=arr)
-        return arr
+    # kept workers forked before hold the old copy (or none): the next split forks them afresh
+    parallel.invalidate_workers()
+    return arr
 
 
 def kept_slab_volume(vox: np.ndarray, axis: int, axes) -> np.ndarray | None:
@@ -235,3 +238,4 @@ def clear_slab_cache() -> None:
     with _SLAB_LOCK:
         _SLAB_KEPT.clear()
         _SLAB_ASKED.clear()
+    parallel.invalidate_workers()

@@ -436,6 +436,7 @@ class ShearWarpPlan:
         b.__dict__.pop("_band_rates", None)
         b.__dict__.pop("_memo", None)
         b._view_memo = {}
+        b._band_rows = (int(a_lo), int(a_hi), int(h_lo), int(h_hi))
         r0, r1 = a_lo - h_lo, a_hi + h_hi
         b.U0 = self.U0 + r0 * self.hu
         b.NA = r1 - r0
@@ -478,6 +479,14 @@ class ShearWarpPlan:
     def band_plan(self, a_lo: int, a_hi: int, h_lo: int = 0, h_hi: int = 0) -> "ShearWarpPlan":
         """:meth:`band` for one render (the band's geometry is remembered with this view)."""
         return self.view_memo(("band", a_lo, a_hi, h_lo, h_hi), lambda: self.band(a_lo, a_hi, h_lo, h_hi)).for_render()
+
+    def _portable_ref(self):
+        """How a kept worker makes this plan again (:func:`.parallel.run_tasks`): from its own view
+        cache, by the view's arguments (and the band's rows), never by pickling the plan."""
+        args = self.__dict__.get("_view_args")
+        if args is None:
+            raise parallel.NotPortable("a plan not made by view_plan")
+        return _plan_in_worker, (args, self.__dict__.get("_band_rows"))
 
     def for_render(self) -> "ShearWarpPlan":
         """A shallow copy for one render: its own :meth:`memo`, the view's :meth:`view_memo` shared."""
@@ -635,6 +644,8 @@ def view_plan(volume, camera, region: ClipRegion, step_mm: float, *, plane_offse
         for val in plan.__dict__.values():
             if isinstance(val, np.ndarray):
                 val.setflags(write=False)  # shared by every render of the view
+        plan._view_args = (camera, region, float(step_mm), float(plane_offset),
+                           None if intermediate_scale is None else float(intermediate_scale))
     with _VIEW_CACHE_LOCK:
         _VIEW_CACHE[key] = plan  # the newest last
         while len(_VIEW_CACHE) > max(0, int(VIEW_CACHE_SIZE)):
@@ -646,10 +657,20 @@ def view_plan(volume, camera, region: ClipRegion, step_mm: float, *, plane_offse
     return plan.for_render()
 
 
+def _plan_in_worker(volume, view_args, band_rows):
+    """The plan of a view (and band) in a kept worker, from its own view cache (see ``_portable_ref``)."""
+    camera, region, step_mm, plane_offset, intermediate_scale = view_args
+    plan = view_plan(volume, camera, region, step_mm, plane_offset=plane_offset,
+                     intermediate_scale=intermediate_scale)
+    return plan if band_rows is None else plan.band_plan(*band_rows)
+
+
 def clear_view_cache() -> None:
-    """Forget every cached view (benchmarks of a first render, tests)."""
+    """Forget every cached view (benchmarks of a first render, tests); kept workers go too, so that
+    they do not render from theirs."""
     with _VIEW_CACHE_LOCK:
         _VIEW_CACHE.clear()
+    parallel.invalidate_workers()
 
 
 class _Block:
@@ -1688,8 +1709,9 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
                balance: "_BandBalance | None" = None):
     """Render row bands of the intermediate image concurrently: threads, or forked processes.
 
-    Each band carries one halo tile on each inner side (no samples, resampling margins only).  Thread
-    bands write straight into ``st``; a process band writes its own rows into shared buffers, which
+    ``st`` is the mode's initial state.  Each band carries one halo tile on each inner side (no
+    samples, resampling margins only).  Thread bands write straight into ``st``; a process band
+    starts from ``mode.init_state`` of its rows and writes its own rows into shared buffers, which
     are copied into ``st`` after every band is done (the first band runs in this process).  Each
     band's work goes to ``balance`` (:class:`_BandBalance`), which cuts the next render's bands.
     """
@@ -1699,28 +1721,24 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
         h_lo = T_ if a_lo > 0 else 0
         h_hi = T_ if a_hi < plan.NA else 0
         sub_plan = plan.band_plan(a_lo, a_hi, h_lo, h_hi)
-        sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
-        sub_stats = {k: 0 for k in _BAND_STATS}
-        prog = progress if n == 0 else None
         out = None
         if processes and n > 0:
             out = {k: parallel.shared_empty((a_hi - a_lo,) + v.shape[1:], v.dtype) for k, v in st.items()}
-        jobs.append(dict(args=(sub_plan, volume, mode, sub_st, sub_stats), prog=prog, rows=(a_lo, a_hi),
-                         halo=h_lo, out=out, stats=sub_stats))
-
-    def call(job):
-        _run_slabs(*job["args"], progress=job["prog"], **kw)
-        if job["out"] is not None:
-            a_lo, a_hi = job["rows"]
-            sub_st = job["args"][3]
-            for k, arr in job["out"].items():
-                arr[...] = sub_st[k][job["halo"]:job["halo"] + (a_hi - a_lo)]
-        return job["stats"]
+        jobs.append(dict(plan=sub_plan, rows=(a_lo, a_hi), halo=(h_lo, h_hi), out=out))
 
     if processes:
+        tasks = []
+        for n, job in enumerate(jobs):
+            a_lo, a_hi = job["rows"]
+            h_lo, h_hi = job["halo"]
+            if n == 0:  # here, straight into the rows of st
+                sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
+                tasks.append((_band_task, (job["plan"], volume, mode, sub_st, None, 0, kw, progress)))
+            else:
+                tasks.append((_band_task, (job["plan"], volume, mode, None, job["out"], h_lo, kw, None)))
         info = {}
-        results = parallel.run_forked([(lambda j=j: call(j)) for j in jobs], info=info)
-        stats["processes"] = 1 + info["forked"]
+        results = parallel.run_tasks(tasks, info=info, **_worker_context(volume))
+        _note_workers(stats, info)
         for job, res in zip(jobs, results):
             job["stats"] = res
             if job["out"] is not None:
@@ -1730,10 +1748,16 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
     else:
         from concurrent.futures import ThreadPoolExecutor
 
+        def call(n, job):
+            a_lo, a_hi = job["rows"]
+            h_lo, h_hi = job["halo"]
+            sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
+            return _band_task(job["plan"], volume, mode, sub_st, None, 0, kw, progress if n == 0 else None)
+
         with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
-            futs = [pool.submit(call, j) for j in jobs]
-            for fut in futs:
-                fut.result()
+            futs = [pool.submit(call, n, j) for n, j in enumerate(jobs)]
+            for job, fut in zip(jobs, futs):
+                job["stats"] = fut.result()
     stats["bands"] = [list(job["rows"]) for job in jobs]
     if balance is not None:
         balance.measured([job["rows"] for job in jobs],
@@ -1741,8 +1765,47 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
     parts = []
     for job in jobs:
         a_lo, a_hi = job["rows"]
-        parts.append((job["stats"], (a_lo - job["halo"], a_hi + (plan.tile if a_hi < plan.NA else 0))))
+        h_lo, h_hi = job["halo"]
+        parts.append((job["stats"], (a_lo - h_lo, a_hi + h_hi)))
     _merge_worker_stats(stats, parts, (plan.NA, plan.NB))
+
+
+def _band_task(plan, volume, mode, st, out, halo: int, kw, progress=None):
+    """One row band of :func:`_run_bands` (here, in a forked child or in a kept worker): composite its
+    slabs into ``st`` (the band's rows with their halos; None: a fresh ``mode.init_state``, which is
+    what a band's rows of a fresh state hold) and copy its own rows, below ``halo`` halo rows, into
+    the shared buffers ``out`` (None: leave them in ``st``).  Returns the band's counters."""
+    sub_stats = {k: 0 for k in _BAND_STATS}
+    if st is None:
+        st = mode.init_state((plan.NA, plan.NB))
+    _run_slabs(plan, volume, mode, st, sub_stats, progress=progress, **kw)
+    if out is not None:
+        for k, arr in out.items():
+            arr[...] = st[k][halo:halo + arr.shape[0]]
+    return sub_stats
+
+
+def _worker_context(volume) -> dict:
+    """What kept workers must hold as it is now to render for ``volume`` (see :func:`.parallel.run_tasks`):
+    the volume object, its geometry and its voxels array, and the sum of a sparse lattice of its
+    voxels (about 4 k of them, some microseconds), which changes where the voxels were changed in
+    place as a whole (a small edit in place can still slip through: assign a new array instead)."""
+    vox = volume.voxels
+    step = [max(1, int(round(n / 16))) for n in vox.shape]
+    lattice = float(np.sum(vox[::step[0], ::step[1], ::step[2]], dtype=np.float64))
+    key = (tuple(volume.spacing_mm), np.asarray(volume.origin_mm, np.float64).tobytes(),
+           np.asarray(volume.direction, np.float64).tobytes(), lattice)
+    return dict(context=volume, context_key=key, context_arrays=(vox,))
+
+
+def _note_workers(stats, info) -> None:
+    """Record in ``stats`` how the workers of a split ran: ``processes`` (including this one),
+    ``kept_workers`` (of them, kept from an earlier render or forked to be kept) and, where the tasks
+    could not go to kept workers, ``workers_not_kept`` (why)."""
+    stats["processes"] = 1 + info["forked"]
+    stats["kept_workers"] = int(info.get("kept", 0))
+    if "not_portable" in info:
+        stats["workers_not_kept"] = info["not_portable"]
 
 
 def _merge_worker_stats(stats, parts, shape) -> None:
@@ -1798,22 +1861,26 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
         for k, v in st.items():
             w_st[k][...] = v
     with parallel.WorkQueue(order) as queue:
-
-        def job(n):
-            sub_stats = {k: 0 for k in _BAND_STATS}
-            peers = [w_st for i, w_st in enumerate(states) if i != n]
-            _run_slabs(plan, volume, mode, states[n], sub_stats, progress=progress if n == 0 else None,
-                       slab_ids=queue, count_brute_force=False, peer_states=peers, **kw)
-            return sub_stats
-
         info = {}
-        results = parallel.run_forked([(lambda n=n: job(n)) for n in range(processes)], info=info)
-    stats["processes"] = 1 + info["forked"]
+        tasks = [(_split_task, (plan, volume, mode, states, n, queue, kw, progress if n == 0 else None))
+                 for n in range(processes)]
+        results = parallel.run_tasks(tasks, info=info, **_worker_context(volume))
+    _note_workers(stats, info)
     for k, v in st.items():
         v[...] = states[0][k]
     for w_st in states[1:]:
         mode.combine(st, w_st)
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
+
+
+def _split_task(plan, volume, mode, states, n: int, queue, kw, progress=None):
+    """Worker ``n`` of :func:`_run_depth_split`: the slabs it takes from ``queue`` into ``states[n]``,
+    skipping by the other workers' partial states as well.  Returns its counters."""
+    sub_stats = {k: 0 for k in _BAND_STATS}
+    peers = [w_st for i, w_st in enumerate(states) if i != n]
+    _run_slabs(plan, volume, mode, states[n], sub_stats, progress=progress, slab_ids=queue,
+               count_brute_force=False, peer_states=peers, **kw)
+    return sub_stats
 
 
 def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> list:
@@ -1899,32 +1966,13 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     for d in dead:
         d[...] = False
     with parallel.StealingRanges([(r[0], r[-1] + 1) for r in runs], max_ranges=max_runs) as ranges:
-
-        def slabs_of(r):
-            while True:
-                si = ranges.take(r)
-                if si is None:
-                    return
-                yield si
-
-        def work(n):
-            r = n if n < len(runs) else ranges.steal()
-            while r is not None:
-                start = ranges.start(r)
-                fronts = [states[q] for q in range(ranges.n_ranges) if q != r and ranges.start(q) < start]
-                yield states[r], slabs_of(r), fronts
-                r = ranges.steal()
-
-        def job(n):
-            sub_stats = {k: 0 for k in _BAND_STATS}
-            _run_slabs(plan, volume, mode, st, sub_stats, progress=progress if n == 0 else None, chunks=work(n),
-                       count_brute_force=False, dead_rays=dead[n], **kw)
-            return sub_stats
-
         info = {}
-        results = parallel.run_forked([(lambda n=n: job(n)) for n in range(processes)], info=info)
+        tasks = [(_chunks_task, (plan, volume, mode, n, len(runs), ranges, states, dead[n], kw,
+                                 progress if n == 0 else None))
+                 for n in range(processes)]
+        results = parallel.run_tasks(tasks, info=info, **_worker_context(volume))
         order = sorted(range(ranges.n_ranges), key=ranges.start)
-    stats["processes"] = 1 + info["forked"]
+    _note_workers(stats, info)
     stats["depth_runs"] = len(order)
     for k, v in st.items():
         v[...] = states[order[0]][k]
@@ -1932,6 +1980,34 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
         mode.merge_behind(st, states[r])
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
     stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
+
+
+def _chunk_runs(ranges, states, n_runs: int, n: int):
+    """The runs worker ``n`` of :func:`_run_depth_chunks` composites, as ``(state, slab ids, front
+    states)``: its own run first (where there is one for it), then whatever it steals."""
+
+    def slabs_of(r):
+        while True:
+            si = ranges.take(r)
+            if si is None:
+                return
+            yield si
+
+    r = n if n < n_runs else ranges.steal()
+    while r is not None:
+        start = ranges.start(r)
+        fronts = [states[q] for q in range(ranges.n_ranges) if q != r and ranges.start(q) < start]
+        yield states[r], slabs_of(r), fronts
+        r = ranges.steal()
+
+
+def _chunks_task(plan, volume, mode, n: int, n_runs: int, ranges, states, dead, kw, progress=None):
+    """Worker ``n`` of :func:`_run_depth_chunks`: its runs of slabs, each into its own state; the rays
+    it finds stopped go into ``dead``.  Returns its counters."""
+    sub_stats = {k: 0 for k in _BAND_STATS}
+    _run_slabs(plan, volume, mode, None, sub_stats, progress=progress, chunks=_chunk_runs(ranges, states, n_runs, n),
+               count_brute_force=False, dead_rays=dead, **kw)
+    return sub_stats
 
 
 def _band_work(plan) -> np.ndarray:

@@ -1,0 +1,68 @@
+"""Module-level tasks for kept-worker tests (a task travels to a kept worker by reference)."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+
+
+class Holder:
+    """A context object: what a kept worker holds from its fork (like a volume)."""
+
+    def __init__(self, values):
+        self.values = np.asarray(values)
+
+
+def pid_of_worker(_ctx=None):
+    return os.getpid()
+
+
+def sum_of_context(ctx, scale):
+    """Reads the context the worker holds since its fork."""
+    return float(ctx.values.sum()) * scale
+
+
+def fill(out, value, ctx=None):
+    """Writes into a shared array made after the worker was forked."""
+    out[...] = value
+    return int(out.size)
+
+
+def take_all(queue):
+    return list(queue)
+
+
+def take_ranges(ranges, r):
+    got = []
+    while True:
+        t = ranges.take(r)
+        if t is None:
+            break
+        got.append(t)
+    stolen = ranges.steal()
+    while stolen is not None:
+        while True:
+            t = ranges.take(stolen)
+            if t is None:
+                break
+            got.append(t)
+        stolen = ranges.steal()
+    return got
+
+
+def fail(message):
+    raise ValueError(message)
+
+
+def die():
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def identity(x):
+    return x
+
+
+def call(fn):
+    return fn()
