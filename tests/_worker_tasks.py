@@ -66,3 +66,14 @@ def identity(x):
 
 def call(fn):
     return fn()
+
+
+def module_lock_free(module_name, lock_name, timeout_s):
+    """Whether this process can take a module's lock (a kept worker must, whoever held it at the fork)."""
+    import importlib
+
+    lock = getattr(importlib.import_module(module_name), lock_name)
+    if not lock.acquire(timeout=timeout_s):
+        return False
+    lock.release()
+    return True

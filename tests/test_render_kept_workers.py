@@ -187,6 +187,9 @@ def test_no_kept_workers_without_a_context_while_another_render_holds_them_or_in
         info = {}
         parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=ctx, info=info)
         assert info["kept"] == 0 and info["forked"] == 1
+    info = {}  # a context without weak references (the workers could not go with it)
+    parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=(1, 2), info=info)
+    assert info["kept"] == 0 and info["forked"] == 1
     monkeypatch.setitem(sys.modules, "bpy", type(sys)("bpy"))
     monkeypatch.setattr(parallel, "KEEP_WORKERS_IN_BLENDER", False)
     info = {}
@@ -204,6 +207,32 @@ def test_invalidating_stops_the_workers():
     (pid,) = parallel.kept_workers()["pids"]
     parallel.invalidate_workers()
     assert parallel.kept_workers()["workers"] == 0 and _reaped(pid)
+
+
+@pytest.mark.parametrize("module, lock", [("voxel_voyage.core.render.shearwarp", "_VIEW_CACHE_LOCK"),
+                                          ("voxel_voyage.core.render.sampling", "_SLAB_LOCK"),
+                                          ("voxel_voyage.core.render.bricks", "_LOCK")])
+def test_a_module_lock_held_by_another_thread_at_the_fork_is_free_in_the_worker(module, lock):
+    import importlib
+
+    held, release = threading.Event(), threading.Event()
+    the_lock = getattr(importlib.import_module(module), lock)
+
+    def hold():
+        with the_lock:
+            held.set()
+            release.wait(30)
+
+    t = threading.Thread(target=hold, daemon=True)
+    t.start()
+    held.wait(30)
+    try:
+        ctx = wt.Holder([0])
+        out = parallel.run_tasks([(wt.identity, (0,)), (wt.module_lock_free, (module, lock, 5.0))], context=ctx)
+    finally:
+        release.set()
+        t.join(30)
+    assert out == [0, True]
 
 
 def test_workers_end_when_their_parent_is_gone():

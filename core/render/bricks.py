@@ -19,12 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import ValidationError
+from . import parallel
 
 __all__ = ["BrickGrid", "brick_grid", "label_masks"]
 
 #: id(voxel array) -> (weak reference to it, {brick size: BrickGrid}); entries go with their arrays.
 _CACHE: dict = {}
 _LOCK = threading.Lock()
+parallel.renew_lock_in_children(globals(), "_LOCK")  # see there: kept workers take it
 
 
 def _cached(voxels, brick):

@@ -16,10 +16,11 @@ runs native threads of its own.
 
 Kept workers (:func:`run_tasks`): renders of the same volume in a row reuse the workers forked for
 the first of them, so that neither process pays for the fork again, nor for the copy-on-write faults
-of the pages both write after it (chest CT, composite, emulated: median of the pairs' times 0.86-0.93
-of a fork per render).  A task then travels as a pickle over a socket: the volume by reference (the
-worker has it from the fork), shared arrays by their memory file and offset, file descriptors
-beside the message, everything else by value.
+of the pages both write after it (bench machine, interleaved against a fork per render: system time
+4-18 ms instead of 24-48 ms per render, wall time 0.86-1.00 as the median of the pairs).  A task then
+travels as a pickle over a socket: the volume by reference (the worker has it from the fork), shared
+arrays by their memory file and offset, file descriptors beside the message, everything else by
+value.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ import numpy as np
 
 __all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "run_tasks", "WorkQueue",
            "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
-           "shutdown_workers", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS", "KEEP_WORKERS_IN_BLENDER",
+           "shutdown_workers", "renew_lock_in_children", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS", "KEEP_WORKERS_IN_BLENDER",
            "PORTABLE_MAX_ARRAY_MB"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
@@ -139,6 +140,17 @@ def _region_of(arr: np.ndarray):
 #: (renders from several threads: a kept worker that inherited another render's write end would keep
 #: that render's reader from ever seeing its end)
 _FORK_LOCK = threading.Lock()
+
+
+def renew_lock_in_children(namespace: dict, name: str) -> None:
+    """Give every child forked from now on a fresh ``threading.Lock`` as ``namespace[name]``.
+
+    A child has only the thread that forked it: a module lock another thread held at the fork
+    would stay held there for good, and a kept worker that takes it (its view cache, its kept
+    slab-order copy) would wait for ever.  The state the lock guards is consistent at the fork
+    (the interpreter lock is held), so a fresh lock is all the child needs."""
+    if hasattr(os, "register_at_fork"):
+        os.register_at_fork(after_in_child=lambda: namespace.__setitem__(name, threading.Lock()))
 
 
 class _ClosedOnExit:
@@ -550,6 +562,8 @@ def _pack_task(fn, args, context):
         raise
     except (pickle.PicklingError, TypeError, AttributeError) as exc:  # e.g. a lambda in a mode
         raise NotPortable(f"{type(exc).__name__}: {exc}") from None
+    if len(pickler.fds) > _MAX_FDS:
+        raise NotPortable(f"a task with {len(pickler.fds)} shared files (at most {_MAX_FDS} travel with it)")
     return out.getvalue(), list(pickler.fds)
 
 
@@ -559,9 +573,7 @@ _MAX_FDS = 250
 
 
 def _send_message(sock, data: bytes, fds=()) -> None:
-    fds = list(fds)
-    if len(fds) > _MAX_FDS:
-        raise NotPortable(f"a task with {len(fds)} shared files (at most {_MAX_FDS})")
+    fds = list(fds)  # at most _MAX_FDS (_pack_task checks)
     header = _HEADER.pack(len(data))
     if fds:
         sent = socket.send_fds(sock, [header], fds)
@@ -801,6 +813,16 @@ def _keeping_allowed() -> bool:
             and ("bpy" not in sys.modules or KEEP_WORKERS_IN_BLENDER))
 
 
+def _weakly_referable(*objs) -> bool:
+    """Kept workers go with their context: it (and its arrays) must take weak references."""
+    try:
+        for obj in objs:
+            weakref.ref(obj)
+    except TypeError:
+        return False
+    return True
+
+
 def _workers_for(context, n: int, key, arrays):
     """(workers, forked now): the kept workers for ``context``, forked now where there are none that
     fit (call with the lock held)."""
@@ -859,7 +881,8 @@ def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info:
     tasks = [(fn, tuple(args)) for fn, args in tasks]
     if info is not None:
         info.update(forked=0, kept=0, new_workers=False)
-    if len(tasks) > 1 and context is not None and _keeping_allowed() and _KEPT_LOCK.acquire(blocking=False):
+    if (len(tasks) > 1 and context is not None and _keeping_allowed() and _weakly_referable(context, *context_arrays)
+            and _KEPT_LOCK.acquire(blocking=False)):
         try:
             try:
                 packed = [_pack_task(fn, args, context) for fn, args in tasks[1:]]

@@ -33,6 +33,7 @@ SLAB_CACHE_MAX_MB = 512
 #: are small renders that gain little from it)
 SLAB_CACHE_IN_BLENDER = False
 _SLAB_LOCK = threading.Lock()
+parallel.renew_lock_in_children(globals(), "_SLAB_LOCK")  # see there: kept workers take it
 _SLAB_KEPT = {}  # "key", "ref", "array": the one copy kept
 _SLAB_ASKED = {}  # key -> (weak reference to the voxels, times asked)
 

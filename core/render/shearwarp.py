@@ -595,6 +595,7 @@ VIEW_CACHE_SIZE = 3
 VIEW_CACHE_MAX_MB = 256.0
 _VIEW_CACHE: "dict[tuple, ShearWarpPlan]" = {}
 _VIEW_CACHE_LOCK = threading.Lock()
+parallel.renew_lock_in_children(globals(), "_VIEW_CACHE_LOCK")  # see there: kept workers take it
 
 
 def _held_bytes(obj, depth: int = 0) -> int:
