@@ -35,20 +35,14 @@ def take_all(queue):
 
 
 def take_ranges(ranges, r):
+    """Every task of range ``r``, then of every range stolen after it."""
     got = []
-    while True:
+    while r is not None:
         t = ranges.take(r)
-        if t is None:
-            break
-        got.append(t)
-    stolen = ranges.steal()
-    while stolen is not None:
-        while True:
-            t = ranges.take(stolen)
-            if t is None:
-                break
+        while t is not None:
             got.append(t)
-        stolen = ranges.steal()
+            t = ranges.take(r)
+        r = ranges.steal()
     return got
 
 

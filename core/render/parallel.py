@@ -634,14 +634,13 @@ def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs i
             return
         data, fds = msg
         try:
+            fn = args = None
             try:
                 fn, args = _TaskUnpickler(io.BytesIO(data), context, fds).load()
-                fn = functools.partial(fn, *args)
-                del args
-                reply = ("ok", fn())
+                reply = ("ok", fn(*args))
             except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
                 reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
-            fn = None
+            fn = args = None  # the task's shared arrays go before the next one comes
             payload = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as exc:  # noqa: BLE001 - e.g. a value that does not pickle
             payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
@@ -751,12 +750,22 @@ _KEPT_LOCK = threading.Lock()  # held while a render uses them (another thread's
 _EPOCH = 0  # bumped by invalidate_workers(): workers forked before see stale caches
 
 
+def _stop_kept(kept: _KeptWorkers, *, kill: bool = True) -> None:
+    """Stop ``kept`` (the kept workers, or a set replaced before) and forget them."""
+    global _KEPT
+    if _KEPT is kept:
+        _KEPT = None
+    kept.close(kill=kill)
+
+
+def _forked(tasks, info):
+    """:func:`run_tasks` without kept workers: a child forked for each task but the first."""
+    return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+
+
 def _drop_workers_of(workers: _KeptWorkers) -> None:
     """The context (volume) of ``workers`` is gone: stop them, so its memory goes too."""
-    global _KEPT
-    if _KEPT is workers:
-        _KEPT = None
-    workers.close()
+    _stop_kept(workers, kill=False)
 
 
 def _forget_in_child() -> None:
@@ -785,24 +794,21 @@ def kept_workers() -> dict:
 def invalidate_workers() -> None:
     """Caches the workers should share have changed (a kept slab-order copy made or dropped, the view
     cache cleared): stop the kept workers, and fork afresh for the next render that needs them."""
-    global _EPOCH, _KEPT
+    global _EPOCH
     _EPOCH += 1
     if _KEPT is not None and _KEPT_LOCK.acquire(blocking=False):
         try:
-            kept, _KEPT = _KEPT, None
-            if kept is not None:
-                kept.close()
+            if _KEPT is not None:
+                _stop_kept(_KEPT, kill=False)
         finally:
             _KEPT_LOCK.release()
 
 
 def shutdown_workers() -> None:
     """Stop the kept workers now (they also stop when their volume is freed and when this process exits)."""
-    global _KEPT
     with _KEPT_LOCK:
-        kept, _KEPT = _KEPT, None
-        if kept is not None:
-            kept.close()
+        if _KEPT is not None:
+            _stop_kept(_KEPT, kill=False)
 
 
 atexit.register(shutdown_workers)
@@ -828,12 +834,10 @@ def _workers_for(context, n: int, key, arrays):
     fit (call with the lock held)."""
     global _KEPT
     kept = _KEPT
-    if kept is not None and not kept.fits(context, n, key, arrays):
-        _KEPT = None
-        kept.close(kill=True)  # idle (the lock is held): nothing of theirs is lost
-        kept = None
-    if kept is not None:
+    if kept is not None and kept.fits(context, n, key, arrays):
         return kept, False
+    if kept is not None:
+        _stop_kept(kept)  # idle (the lock is held): nothing of theirs is lost
     sys.stdout.flush()
     sys.stderr.flush()
     if TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
@@ -877,7 +881,6 @@ def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info:
     ``new_workers`` (True where they were forked for this call) and, where a task could not travel,
     ``not_portable`` (why).
     """
-    global _KEPT
     tasks = [(fn, tuple(args)) for fn, args in tasks]
     if info is not None:
         info.update(forked=0, kept=0, new_workers=False)
@@ -894,30 +897,27 @@ def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info:
                 return _run_kept(tasks, packed, context, context_key, tuple(context_arrays), info)
         finally:
             _KEPT_LOCK.release()
-    return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+    return _forked(tasks, info)
 
 
 def _run_kept(tasks, packed, context, key, arrays, info):
-    global _KEPT
     try:
         kept, new = _workers_for(context, len(packed), key, arrays)
     except OSError:  # no memory or process slots for the workers: fork per task (which copes with that)
-        return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+        return _forked(tasks, info)
     try:
         for (_, sock), (data, fds) in zip(kept.workers, packed):
             _send_message(sock, data, fds)
     except OSError:  # a worker went away before its task: none has run, so fork per task instead
-        _KEPT = None
-        kept.close(kill=True)
-        return run_forked([functools.partial(fn, *args) for fn, args in tasks], info=info)
+        _stop_kept(kept)
+        return _forked(tasks, info)
     if info is not None:
         info.update(forked=len(packed), kept=len(packed), new_workers=new)
     try:
         fn, args = tasks[0]
         results = [fn(*args)]
     except BaseException:
-        _KEPT = None
-        kept.close(kill=True)
+        _stop_kept(kept)
         raise
     error = None
     lost = False
@@ -929,13 +929,11 @@ def _run_kept(tasks, packed, context, key, arrays, info):
             results.append(None)
             lost = lost or isinstance(exc, _WorkerLost)
         except BaseException:  # e.g. ^C while waiting: the workers' state is unknown
-            _KEPT = None
-            kept.close(kill=True)
+            _stop_kept(kept)
             raise
     kept.tasks_served += len(packed)
     if lost:  # a worker died: the others are not worth keeping either
-        _KEPT = None
-        kept.close(kill=True)
+        _stop_kept(kept)
     if error is not None:
         raise error
     return results
