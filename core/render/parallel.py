@@ -45,7 +45,8 @@ import numpy as np
 
 __all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "run_tasks", "WorkQueue",
            "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
-           "shutdown_workers", "renew_lock_in_children", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS", "KEEP_WORKERS_IN_BLENDER",
+           "shutdown_workers", "renew_lock_in_children", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS",
+           "KEEP_WORKERS_IN_BLENDER",
            "PORTABLE_MAX_ARRAY_MB"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
@@ -57,6 +58,10 @@ AUTO_MIN_SAMPLES = 4_000_000
 
 class WorkerError(RuntimeError):
     """A forked worker failed: the message carries its exception and traceback."""
+
+
+class _WorkerLost(WorkerError):
+    """A worker process ended without replying (killed, or its loop failed)."""
 
 
 def fork_available() -> bool:
@@ -170,8 +175,9 @@ class WorkQueue(_ClosedOnExit):
     The numbers are written into a pipe before the fork and its write end is closed, so every
     :meth:`take` is one 4-byte read (pipe reads that small are atomic: no task is taken twice or
     torn), and an empty pipe reads as the end, never blocks (the read end does not block either:
-    a process forked by another thread while the write end was open would hold it open).  A worker that finishes early takes
-    more tasks, which evens out workers that run at different speeds.  Use as a context manager
+    a process forked by another thread while the write end was open would hold it open).  A
+    worker that finishes early takes more tasks, which evens out workers that run at different
+    speeds.  Use as a context manager
     (or call :meth:`close`) in the process that made it; children exit without closing.
     """
 
@@ -360,15 +366,7 @@ def _collect(pid: int, rfd: int, *, kill: bool):
     _, status = os.waitpid(pid, 0)
     if kill:
         return None
-    if not data:
-        if os.WIFSIGNALED(status):
-            raise WorkerError(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
-        raise WorkerError(f"render worker process {pid} exited with status {os.waitstatus_to_exitcode(status)} "
-                          "and no reply")
-    reply = pickle.loads(data)
-    if reply[0] == "ok":
-        return reply[1]
-    raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
+    return _reply_value(data, pid, status)
 
 
 def _find_malloc_trim():
@@ -393,6 +391,36 @@ _MALLOC_TRIM = _find_malloc_trim()
 TRIM_BEFORE_FORK = True
 
 
+def _before_fork() -> None:
+    """What a process does before it forks workers: flush its output, which would otherwise be
+    written twice (by the parent and by nobody: children use _exit), and hand the free heap pages
+    back to the kernel.  The heap keeps the pages of freed arrays (earlier renders' blocks and
+    planes); after the fork both processes share them copy-on-write, and every page either one
+    writes again is copied first.  Released now, they come back as fresh pages where they are
+    touched.  Oblique phantom MIP, interleaved: page faults per render 14.9 k -> 9.9 k here and
+    13.5 k -> 8.2 k in the child, system time 43 -> 34 and 37 -> 26 ms, wall 0.96x."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
+def _reply_value(data: bytes, pid: int, status):
+    """The value of a worker's pickled reply ``data``, or :class:`WorkerError` for a failure, or
+    :class:`_WorkerLost` where there is no reply (``status``: its wait status, None if unknown)."""
+    if not data:
+        if status is not None and os.WIFSIGNALED(status):
+            raise _WorkerLost(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
+        if status is not None:
+            raise _WorkerLost(f"render worker process {pid} exited with status "
+                              f"{os.waitstatus_to_exitcode(status)} and no reply")
+        raise _WorkerLost(f"render worker process {pid} ended without a reply")
+    reply = pickle.loads(data)
+    if reply[0] == "ok":
+        return reply[1]
+    raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
+
+
 def run_forked(jobs, *, info: dict | None = None):
     """Run zero-argument callables at once: the first here, each other one in a forked child.
 
@@ -410,16 +438,11 @@ def run_forked(jobs, *, info: dict | None = None):
         return []
     if len(jobs) > 1 and not hasattr(os, "fork"):
         raise WorkerError("this platform cannot fork worker processes")
-    # buffered output would otherwise be written twice (by the parent and by nobody: children use _exit)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    if len(jobs) > 1 and TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
-        # The heap keeps the pages of freed arrays (earlier renders' blocks and planes).  After the
-        # fork both processes share them copy-on-write, and every page either one writes again is
-        # copied first.  Released now, they come back as fresh pages where they are touched.
-        # Oblique phantom MIP, interleaved: page faults per render 14.9 k -> 9.9 k here and
-        # 13.5 k -> 8.2 k in the child, system time 43 -> 34 and 37 -> 26 ms, wall 0.96x.
-        _MALLOC_TRIM(0)
+    if len(jobs) > 1:
+        _before_fork()
+    else:
+        sys.stdout.flush()
+        sys.stderr.flush()
     children = []  # (index, pid, read end) of each forked job
     local = []  # jobs that could not be forked (no memory or process slots): run here afterwards
     try:
@@ -650,10 +673,6 @@ def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs i
         _send_message(sock, payload)
 
 
-class _WorkerLost(WorkerError):
-    """A worker process ended without replying (killed, or its loop failed)."""
-
-
 class _KeptWorkers:
     """Worker processes forked once for a context (a volume) that serve tasks until closed."""
 
@@ -769,18 +788,18 @@ def _drop_workers_of(workers: _KeptWorkers) -> None:
 
 
 def _forget_in_child() -> None:
-    """In any forked child: the kept workers belong to the parent (close only our copies of their
-    sockets), and the locks another thread of the parent held are not held here."""
-    global _KEPT, _KEPT_LOCK, _FORK_LOCK
+    """In any forked child: the kept workers belong to the parent (close only our copies of their sockets)."""
+    global _KEPT
     kept, _KEPT = _KEPT, None
-    _KEPT_LOCK = threading.Lock()
-    _FORK_LOCK = threading.Lock()
     if kept is not None:
         kept.close()
 
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_in_child)
+# the locks another thread of the parent held are not held in a child
+renew_lock_in_children(globals(), "_KEPT_LOCK")
+renew_lock_in_children(globals(), "_FORK_LOCK")
 
 
 def kept_workers() -> dict:
@@ -838,28 +857,20 @@ def _workers_for(context, n: int, key, arrays):
         return kept, False
     if kept is not None:
         _stop_kept(kept)  # idle (the lock is held): nothing of theirs is lost
-    sys.stdout.flush()
-    sys.stderr.flush()
-    if TRIM_BEFORE_FORK and _MALLOC_TRIM is not None:
-        _MALLOC_TRIM(0)  # see run_forked
+    _before_fork()
     kept = _KEPT = _KeptWorkers(context, n, _EPOCH, key, arrays)
     return kept, True
 
 
 def _collect_reply(pid: int, sock):
     msg = _recv_message(sock, with_fds=False)
-    if msg is None:
-        try:
-            _, status = os.waitpid(pid, 0)
-        except ChildProcessError:
-            status = None
-        if status is not None and os.WIFSIGNALED(status):
-            raise _WorkerLost(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
-        raise _WorkerLost(f"render worker process {pid} ended without a reply")
-    reply = pickle.loads(msg[0])
-    if reply[0] == "ok":
-        return reply[1]
-    raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
+    if msg is not None:
+        return _reply_value(msg[0], pid, None)
+    try:
+        _, status = os.waitpid(pid, 0)
+    except ChildProcessError:
+        status = None
+    return _reply_value(b"", pid, status)
 
 
 def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info: dict | None = None):

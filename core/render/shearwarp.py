@@ -1727,16 +1727,18 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
             out = {k: parallel.shared_empty((a_hi - a_lo,) + v.shape[1:], v.dtype) for k, v in st.items()}
         jobs.append(dict(plan=sub_plan, rows=(a_lo, a_hi), halo=(h_lo, h_hi), out=out))
 
+    def rows_of_st(job):
+        """The band's rows of ``st`` with its halos (a view: the band writes straight into ``st``)."""
+        (a_lo, a_hi), (h_lo, h_hi) = job["rows"], job["halo"]
+        return {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
+
     if processes:
         tasks = []
         for n, job in enumerate(jobs):
-            a_lo, a_hi = job["rows"]
-            h_lo, h_hi = job["halo"]
             if n == 0:  # here, straight into the rows of st
-                sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
-                tasks.append((_band_task, (job["plan"], volume, mode, sub_st, None, 0, kw, progress)))
+                tasks.append((_band_task, (job["plan"], volume, mode, rows_of_st(job), None, 0, kw, progress)))
             else:
-                tasks.append((_band_task, (job["plan"], volume, mode, None, job["out"], h_lo, kw, None)))
+                tasks.append((_band_task, (job["plan"], volume, mode, None, job["out"], job["halo"][0], kw, None)))
         info = {}
         results = parallel.run_tasks(tasks, info=info, **_worker_context(volume))
         _note_workers(stats, info)
@@ -1750,10 +1752,7 @@ def _run_bands(plan, volume, mode, st, stats, bands, kw, *, progress, processes:
         from concurrent.futures import ThreadPoolExecutor
 
         def call(n, job):
-            a_lo, a_hi = job["rows"]
-            h_lo, h_hi = job["halo"]
-            sub_st = {k: v[a_lo - h_lo:a_hi + h_hi] for k, v in st.items()}
-            return _band_task(job["plan"], volume, mode, sub_st, None, 0, kw, progress if n == 0 else None)
+            return _band_task(job["plan"], volume, mode, rows_of_st(job), None, 0, kw, progress if n == 0 else None)
 
         with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
             futs = [pool.submit(call, n, j) for n, j in enumerate(jobs)]
