@@ -14,8 +14,8 @@ plots ``docs/img/render_*.png``:
 1. Targets: axis-aligned MIP vs one ``np.max`` pass; oblique MIP at 0.5 mm,
    composite and shaded composite DVR vs ``vtkFixedPointVolumeRayCastMapper``
    (2 threads, auto-adjust off, same view, image size and sample
-   distance): time ratio (best of N wall-clock runs, CPU time too, children's
-   included) and image difference; ours renders with its default, two forked
+   distance): time ratio (best of N wall-clock runs, CPU time too, the worker
+   processes' included as they report it) and image difference; ours renders with its default, two forked
    processes on this machine (``--processes``: slabs for MIP and MinIP, row
    bands for compositing), and is also timed in one process in the same run; early termination + skipping sample reduction
    with CT-Colon-Wall.  Both sides are timed on repeated renders of the same view (VTK keeps
@@ -184,12 +184,14 @@ def _vtk_interleaved(job: dict, ours, pairs: int) -> dict:
 
 # ----------------------------------------------------------------------------- helpers
 def _cpu_seconds() -> float:
-    """CPU time of this process and of its reaped children (forked render workers)."""
-    t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    """CPU time of this process (its threads included)."""
+    return time.process_time()
 
 
 def best_of(fn, repeats: int):
+    """(last value, best wall seconds, CPU seconds of that run).  The CPU time is this process's plus,
+    for a render, what its worker processes spent on it (``stats["worker_cpu_seconds"]``, reported by
+    the workers themselves: kept workers are never reaped, so children times would miss them)."""
     best = None
     out = None
     cpu_best = None
@@ -199,6 +201,9 @@ def best_of(fn, repeats: int):
         out = fn()
         dt = time.perf_counter() - t0
         dc = _cpu_seconds() - c0
+        stats = getattr(out, "stats", None)
+        if isinstance(stats, dict):
+            dc += float(stats.get("worker_cpu_seconds", 0.0))
         if best is None or dt < best:
             best, cpu_best = dt, dc
     return out, best, cpu_best

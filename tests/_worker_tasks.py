@@ -71,3 +71,13 @@ def module_lock_free(module_name, lock_name, timeout_s):
         return False
     lock.release()
     return True
+
+
+def burn_cpu(seconds):
+    """Spins for ``seconds`` of this process's CPU time; returns the pid."""
+    import time
+
+    end = time.process_time() + seconds
+    while time.process_time() < end:
+        pass
+    return os.getpid()

@@ -70,6 +70,26 @@ def test_workers_are_kept_for_the_same_context_and_read_it():
     assert parallel.kept_workers()["tasks_served"] == 4
 
 
+def test_the_workers_report_the_cpu_time_of_their_tasks(monkeypatch):
+    """A kept worker is never reaped, so the children times miss it: it reports its tasks' CPU time
+    itself, and so does a child forked per task (the bench adds it to the parent's own)."""
+    ctx = wt.Holder([1.0])
+    tasks = [(wt.identity, (0,)), (wt.burn_cpu, (0.15,)), (wt.burn_cpu, (0.05,))]
+    for keep in (True, False):
+        monkeypatch.setattr(parallel, "KEEP_WORKERS", keep)
+        info = {}
+        parallel.run_tasks(tasks, context=ctx, info=info)
+        assert info["kept"] == (2 if keep else 0)
+        assert 0.2 <= info["worker_cpu_s"] < 5.0
+    vol = blob_volume(n=(40, 40, 32), dtype=np.float32)
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=64)
+    monkeypatch.setattr(parallel, "KEEP_WORKERS", True)
+    two = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, processes=2)
+    assert two.stats["processes"] == 2 and two.stats["worker_cpu_seconds"] > 0
+    one = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, processes=1)
+    assert one.stats.get("worker_cpu_seconds", 0.0) == 0.0
+
+
 def test_a_kept_worker_writes_into_shared_memory_made_after_its_fork():
     ctx = wt.Holder([1.0])
     parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=ctx)

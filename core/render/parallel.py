@@ -38,6 +38,7 @@ import socket
 import struct
 import sys
 import threading
+import time
 import traceback
 import weakref
 
@@ -343,7 +344,10 @@ def _attached_ranges(tab, count, fd: "SharedFd") -> StealingRanges:
 def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked child (coverage does not follow)
     status = 0
     try:
-        payload = pickle.dumps(("ok", job()), protocol=pickle.HIGHEST_PROTOCOL)
+        value = job()
+        # the child's CPU time since the fork (its page copies included): a reaped child's is in the
+        # parent's children times as well, but a kept worker is never reaped between renders
+        payload = pickle.dumps(("ok", value, time.process_time()), protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException as exc:  # noqa: BLE001 - every failure is sent to the parent, which raises it
         status = 1
         payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
@@ -355,7 +359,8 @@ def _child(job, wfd: int) -> None:  # pragma: no cover - runs in the forked chil
 
 
 def _collect(pid: int, rfd: int, *, kill: bool):
-    """Read one child's pickled reply and reap it; ``kill``: stop it first (the parent failed)."""
+    """Read one child's pickled reply and reap it; ``kill``: stop it first (the parent failed).
+    Returns ``(value, CPU seconds the child spent)``."""
     if kill:
         try:
             os.kill(pid, signal.SIGKILL)
@@ -406,8 +411,9 @@ def _before_fork() -> None:
 
 
 def _reply_value(data: bytes, pid: int, status):
-    """The value of a worker's pickled reply ``data``, or :class:`WorkerError` for a failure, or
-    :class:`_WorkerLost` where there is no reply (``status``: its wait status, None if unknown)."""
+    """``(value, CPU seconds of the task)`` of a worker's pickled reply ``data``, or :class:`WorkerError`
+    for a failure, or :class:`_WorkerLost` where there is no reply (``status``: its wait status, None
+    if unknown)."""
     if not data:
         if status is not None and os.WIFSIGNALED(status):
             raise _WorkerLost(f"render worker process {pid} was killed by signal {os.WTERMSIG(status)}")
@@ -417,7 +423,7 @@ def _reply_value(data: bytes, pid: int, status):
         raise _WorkerLost(f"render worker process {pid} ended without a reply")
     reply = pickle.loads(data)
     if reply[0] == "ok":
-        return reply[1]
+        return reply[1], float(reply[2])
     raise WorkerError(f"render worker process failed: {reply[1]}\n{reply[2]}")
 
 
@@ -427,13 +433,14 @@ def run_forked(jobs, *, info: dict | None = None):
     Returns their return values in order (children's values are pickled back, so keep them small;
     arrays go into :func:`shared_empty` buffers made before the call).  Where ``fork`` fails (no
     memory or process slots), that job and the ones after it run here, one after another;
-    ``info["forked"]`` (when a dict is given) says how many children ran.  A child's exception is raised
+    ``info["forked"]`` (when a dict is given) says how many children ran and ``info["worker_cpu_s"]``
+    the CPU seconds they spent.  A child's exception is raised
     here as :class:`WorkerError` with the child's traceback; if the parent's own job raises, the
     children are killed and reaped before the exception propagates.
     """
     jobs = list(jobs)
     if info is not None:
-        info["forked"] = 0
+        info.update(forked=0, worker_cpu_s=0.0)
     if not jobs:
         return []
     if len(jobs) > 1 and not hasattr(os, "fork"):
@@ -477,9 +484,12 @@ def run_forked(jobs, *, info: dict | None = None):
     error = None
     for n, pid, rfd in children:
         try:
-            results[n] = _collect(pid, rfd, kill=False)
+            results[n], cpu_s = _collect(pid, rfd, kill=False)
         except WorkerError as exc:  # reap every child before raising the first failure
             error = error or exc
+            continue
+        if info is not None:
+            info["worker_cpu_s"] += cpu_s
     if error is not None:
         raise error
     return results
@@ -659,8 +669,11 @@ def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs i
         try:
             fn = args = None
             try:
+                cpu0 = time.process_time()
                 fn, args = _TaskUnpickler(io.BytesIO(data), context, fds).load()
-                reply = ("ok", fn(*args))
+                value = fn(*args)
+                reply = ("ok", value, time.process_time() - cpu0)
+                value = None
             except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
                 reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
             fn = args = None  # the task's shared arrays go before the next one comes
@@ -889,12 +902,13 @@ def run_tasks(tasks, *, context=None, context_key=None, context_arrays=(), info:
     killed and reaped before the exception propagates.
 
     ``info`` (a dict) gets ``forked`` (workers that ran a task), ``kept`` (of them, kept workers),
-    ``new_workers`` (True where they were forked for this call) and, where a task could not travel,
-    ``not_portable`` (why).
+    ``new_workers`` (True where they were forked for this call), ``worker_cpu_s`` (the CPU seconds
+    the workers spent on these tasks: a kept worker is not reaped, so the parent's children times
+    miss it) and, where a task could not travel, ``not_portable`` (why).
     """
     tasks = [(fn, tuple(args)) for fn, args in tasks]
     if info is not None:
-        info.update(forked=0, kept=0, new_workers=False)
+        info.update(forked=0, kept=0, new_workers=False, worker_cpu_s=0.0)
     if (len(tasks) > 1 and context is not None and _keeping_allowed() and _weakly_referable(context, *context_arrays)
             and _KEPT_LOCK.acquire(blocking=False)):
         try:
@@ -934,14 +948,18 @@ def _run_kept(tasks, packed, context, key, arrays, info):
     lost = False
     for pid, sock in kept.workers:
         try:
-            results.append(_collect_reply(pid, sock))
+            value, cpu_s = _collect_reply(pid, sock)
         except WorkerError as exc:  # collect every reply before raising the first failure
             error = error or exc
             results.append(None)
             lost = lost or isinstance(exc, _WorkerLost)
+            continue
         except BaseException:  # e.g. ^C while waiting: the workers' state is unknown
             _stop_kept(kept)
             raise
+        results.append(value)
+        if info is not None:
+            info["worker_cpu_s"] += cpu_s
     kept.tasks_served += len(packed)
     if lost:  # a worker died: the others are not worth keeping either
         _stop_kept(kept)

@@ -1800,10 +1800,12 @@ def _worker_context(volume) -> dict:
 
 def _note_workers(stats, info) -> None:
     """Record in ``stats`` how the workers of a split ran: ``processes`` (including this one),
-    ``kept_workers`` (of them, kept from an earlier render or forked to be kept) and, where the tasks
-    could not go to kept workers, ``workers_not_kept`` (why)."""
+    ``kept_workers`` (of them, kept from an earlier render or forked to be kept),
+    ``worker_cpu_seconds`` (the CPU time the other processes spent on their tasks) and, where the
+    tasks could not go to kept workers, ``workers_not_kept`` (why)."""
     stats["processes"] = 1 + info["forked"]
     stats["kept_workers"] = int(info.get("kept", 0))
+    stats["worker_cpu_seconds"] = stats.get("worker_cpu_seconds", 0.0) + float(info.get("worker_cpu_s", 0.0))
     if "not_portable" in info:
         stats["workers_not_kept"] = info["not_portable"]
 
