@@ -278,6 +278,58 @@ def test_the_occluded_share_counts_the_bricks_behind_an_opaque_layer():
     assert mode.occluded_share(grid, 2, 1.0, 8.0) == pytest.approx(1 / 3)
 
 
+def test_the_occluded_share_is_remembered_with_the_grid_by_the_tables_content(colon, monkeypatch):
+    """Every render makes its classifier afresh: the share found for one is found again for an equal
+    table (no second pass over the grid) and computed anew for another table or another grid."""
+    from voxel_voyage.core.render import shearwarp
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.bricks import brick_grid
+    from voxel_voyage.core.render.geometry import clip_region
+
+    vol, _ = colon
+    cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=48)
+    plan = shearwarp.view_plan(vol, cam, clip_region(vol), 1.0)
+    voxels = vol.voxels.copy()  # a grid of its own: other tests' renders filled the volume's
+    grid = brick_grid(voxels, brick=8)
+    calls = []
+    composite = type(build_mode("dvr", classifier=ramp_classifier(-300, 200, 0.05)))
+    real = composite.occluded_share
+
+    def counted(self, *a):
+        calls.append(self.cls.fingerprint)
+        return real(self, *a)
+
+    monkeypatch.setattr(composite, "occluded_share", counted)
+    modes = [build_mode("dvr", classifier=ramp_classifier(-300, 200, 0.05), shading="post") for _ in range(2)]
+    other = build_mode("dvr", classifier=ramp_classifier(-1100, -1050, 1.0, step_edge=True), shading="post")
+    assert modes[0].cls is not modes[1].cls and modes[0].cls.fingerprint == modes[1].cls.fingerprint
+    assert other.cls.fingerprint != modes[0].cls.fingerprint
+    got = [shearwarp._depth_runs_pay(plan, m, grid) for m in (*modes, other, other)]
+    assert got == [True, True, False, False]
+    assert len(calls) == 2  # one for each table
+    more = vol.voxels.copy()
+    assert shearwarp._depth_runs_pay(plan, modes[0], brick_grid(more, brick=8)) and len(calls) == 3
+
+
+def test_merging_a_run_behind_in_place_gives_the_copying_merge():
+    from voxel_voyage.core.render.api import build_mode
+
+    mode = build_mode("dvr", classifier=ramp_classifier(-300, 200, 0.05))
+    rng = np.random.default_rng(3)
+    alpha = rng.random((5, 7, 1)).astype(np.float32)
+    front = {"rgba": np.concatenate([rng.random((5, 7, 3)).astype(np.float32) * alpha, alpha], axis=-1)}
+    back = {"rgba": rng.random((5, 7, 4)).astype(np.float32)}
+    want = front["rgba"] + back["rgba"] * (1.0 - front["rgba"][..., 3:])
+    kept = back["rgba"].copy()
+    a = {"rgba": front["rgba"].copy()}
+    mode.merge_behind(a, back)
+    np.testing.assert_array_equal(back["rgba"], kept)  # not consumed: unchanged
+    b = {"rgba": front["rgba"].copy()}
+    mode.merge_behind(b, back, consume=True)
+    np.testing.assert_allclose(a["rgba"], want, rtol=1e-6)
+    np.testing.assert_array_equal(b["rgba"], a["rgba"])
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(0.0, 3.0, allow_nan=False, width=32), min_size=2, max_size=80),
        st.lists(st.tuples(st.floats(-1100, 3100), st.floats(0, 2000)), min_size=1, max_size=30))

@@ -16,6 +16,7 @@ opacity per 1 mm; a sample of length ``l`` mm has opacity
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 
@@ -120,6 +121,18 @@ class Classifier:
     @property
     def size(self) -> int:
         return int(self.alpha_per_mm.shape[0])
+
+    @property
+    def fingerprint(self) -> bytes:
+        """A digest of the opacity table and its value range: equal for classifiers made afresh from
+        the same transfer function (what depends on opacity alone can be remembered by it)."""
+        hit = self._cache.get("fingerprint")
+        if hit is None:
+            h = hashlib.blake2b(digest_size=16)
+            h.update(np.asarray([self.hu_min, self.hu_max], np.float64).tobytes())
+            h.update(self.alpha_per_mm.tobytes())
+            hit = self._cache["fingerprint"] = h.digest()
+        return hit
 
     # ------------------------------------------------------------------ indexing
     def index(self, values) -> np.ndarray:

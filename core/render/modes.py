@@ -296,8 +296,9 @@ class Mode:
     #: merge with :meth:`merge_behind` (composite DVR; see ``shearwarp._run_depth_chunks``)
     depth_ordered = False
 
-    def merge_behind(self, st, back) -> None:
-        """Composite ``back`` (the state of the depth range right behind ``st``'s) under ``st``, in place."""
+    def merge_behind(self, st, back, *, consume: bool = False) -> None:
+        """Composite ``back`` (the state of the depth range right behind ``st``'s) under ``st``, in place
+        (``consume``: ``back`` is not needed afterwards and may be changed on the way)."""
         raise NotImplementedError(f"{type(self).__name__} has no partial states by depth")
 
     def occluded_share(self, grid, axis: int, sigma: float, brick_mm: float) -> float:
@@ -575,9 +576,11 @@ class Composite(Mode):
 
     depth_ordered = True
 
-    def merge_behind(self, st, back):
+    def merge_behind(self, st, back, *, consume: bool = False):
         acc = st["rgba"]
-        add = np.array(back["rgba"], dtype=np.float32, copy=True)
+        add = back["rgba"]
+        if not (consume and add.dtype == np.float32 and add.flags.writeable):
+            add = np.array(add, dtype=np.float32, copy=True)
         _scale_channels(add, np.subtract(np.float32(1.0), acc[..., 3]))
         acc += add
 

@@ -43,6 +43,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+import weakref
 
 import numpy as np
 import scipy.sparse as _sp
@@ -1377,6 +1378,8 @@ def _tile_brick_ranges(plan, m0: int, m1: int, needs_prev: bool, B: int):
           _brick_index(v_lo, lo[1], hi[1], B, nbv), _brick_index(v_hi, lo[1], hi[1], B, nbv))
     bp_a = int(np.clip(math.floor(min(max(min(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
     bp_b = int(np.clip(math.floor(min(max(max(Pa, Pb), lo[2]), hi[2]) / B), 0, n_bp - 1))
+    for arr in uv:
+        arr.flags.writeable = False  # kept with the view (geometry only)
     return Pa, Pb, uv, (bp_a, bp_b)
 
 
@@ -1932,8 +1935,30 @@ def _depth_runs_pay(plan, mode, bricks) -> bool:
     if bricks is None:
         return mode.termination is None
     axis = plan.perm[2]
-    share = mode.occluded_share(bricks, axis, plan.sigma, bricks.brick * float(np.linalg.norm(plan.A[:, axis])))
+    brick_mm = bricks.brick * float(np.linalg.norm(plan.A[:, axis]))
+    fingerprint = getattr(getattr(mode, "cls", None), "fingerprint", None)
+    if fingerprint is None:
+        return mode.occluded_share(bricks, axis, plan.sigma, brick_mm) <= DEPTH_RUNS_MAX_OCCLUDED
+    # the grid is kept per voxel array and every render makes its classifier afresh: the share is
+    # remembered with the grid, by the tables' content (5.6 ms of a two-process shaded chest CT render
+    # before its workers start)
+    key = (fingerprint, mode.termination, axis, plan.sigma > 0, round(brick_mm, 9))
+    with _OCCLUDED_LOCK:
+        known = _OCCLUDED_SHARES.setdefault(bricks, {})
+        share = known.get(key)
+    if share is None:
+        share = mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
+        with _OCCLUDED_LOCK:
+            if len(known) > 32:
+                known.clear()
+            known[key] = share
     return share <= DEPTH_RUNS_MAX_OCCLUDED
+
+
+#: per brick grid (kept per voxel array by :func:`.bricks.brick_grid`): the occluded shares already found
+_OCCLUDED_SHARES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_OCCLUDED_LOCK = threading.Lock()
+parallel.renew_lock_in_children(globals(), "_OCCLUDED_LOCK")
 
 
 def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes: int):
@@ -1979,7 +2004,7 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     for k, v in st.items():
         v[...] = states[order[0]][k]
     for r in order[1:]:
-        mode.merge_behind(st, states[r])
+        mode.merge_behind(st, states[r], consume=True)  # the runs' states are dropped right after
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
     stats["rays_terminated_early"] += int(np.count_nonzero(np.logical_or.reduce(dead)))
 
@@ -2303,7 +2328,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                     dead_rays.reshape(-1)[gone] = True
                 counted_dead |= newly
             active = in_slab & t_alive
-            Pa, Pb, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = _tile_brick_ranges(plan, m0, m1, needs_prev, B)
+            Pa, Pb, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = plan.view_memo(
+                ("tile_brick_ranges", m0, m1, needs_prev, B), lambda: _tile_brick_ranges(plan, m0, m1, needs_prev, B))
             if S_uvp is not None and np.any(active):
                 S2 = S_uvp[:, :, bp_a:bp_b + 1].max(axis=2)
                 tmax = _range_max(S2, bu_lo, bu_hi, bv_lo, bv_hi)
