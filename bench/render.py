@@ -16,8 +16,8 @@ plots ``docs/img/render_*.png``:
    (2 threads, auto-adjust off, same view, image size and sample
    distance): time ratio (best of N wall-clock runs, CPU time too, the worker
    processes' included as they report it) and image difference; ours renders with its default, two forked
-   processes on this machine (``--processes``: slabs for MIP and MinIP, row
-   bands for compositing), and is also timed in one process in the same run; early termination + skipping sample reduction
+   processes on this machine (``--processes``: slabs for MIP and MinIP, runs
+   of slabs or row bands for compositing), and is also timed in one process in the same run; early termination + skipping sample reduction
    with CT-Colon-Wall.  Both sides are timed on repeated renders of the same view (VTK keeps
    its gradient and normal tables, ours the view's plan, slab tile counts and warp: see
    ``shearwarp.view_plan``); the first render of each is reported beside them.

@@ -122,7 +122,8 @@ def test_cuts_that_would_cycle_settle_on_the_best_one_tried():
 
 
 @needs_fork
-def test_repeated_renders_settle_on_one_cut_within_the_termination_bound(colon):
+def test_repeated_renders_settle_on_one_cut_within_the_termination_bound(colon, monkeypatch):
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)  # row bands, not depth runs
     vol, _ = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=96)
     kw = dict(mode="dvr", tf="CT-Bone", shading=None, step_mm=0.5)

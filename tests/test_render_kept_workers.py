@@ -312,6 +312,7 @@ def test_kept_workers_render_the_image_of_workers_forked_per_render(colon, kind,
     kw = {"bands": dict(mode="dvr", tf="CT-Bone"), "split": dict(mode="mip"),
           "runs": dict(mode="dvr", tf="CT-Bone", shading="post")}[kind]
     monkeypatch.setattr(shearwarp, "BAND_REBALANCE_MIN_SHARE", 1e9)  # the same band cut every time
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)  # bands: row bands
     cam = _cam(colon)
     one = render(colon, camera=cam, step_mm=1.0, processes=1, **kw)
     monkeypatch.setattr(parallel, "KEEP_WORKERS", False)

@@ -178,15 +178,19 @@ def test_a_work_queue_hands_each_task_to_exactly_one_process():
 
 
 @needs_fork
-def test_shaded_composite_splits_the_depth_between_processes(colon):
-    """Shaded DVR hands runs of consecutive slabs to the workers and merges them front to back with
+def test_shaded_composite_splits_the_depth_between_processes(colon, monkeypatch):
+    """Shaded and unshaded DVR hand runs of consecutive slabs to the workers and merge them front to back with
     the over operator: without early termination the image of one process (float rounding); with it,
     rays behind another run may go on a little longer, so pixels move by less than 1 - threshold."""
     vol, _ = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
     cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
-    kw = dict(mode="dvr", tf=cls, step_mm=0.5, shading="post")
-    for et in (None, 0.99):
+    from voxel_voyage.core.render import shearwarp
+
+    # this table stops many rays early: unshaded renders would take row bands by themselves
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", shearwarp.DEPTH_RUNS_MAX_OCCLUDED)
+    for shading, et in (("post", None), ("post", 0.99), (None, None), (None, 0.99)):
+        kw = dict(mode="dvr", tf=cls, step_mm=0.5, shading=shading)
         one = render(vol, camera=cam, processes=1, early_termination=et, **kw)
         two = render(vol, camera=cam, processes=2, early_termination=et, **kw)
         assert two.stats["processes"] == 2
@@ -204,7 +208,8 @@ def test_shaded_composite_splits_the_depth_between_processes(colon):
 
 
 @needs_fork
-@pytest.mark.parametrize("variant", ["contour", "gradient_modulation", "preintegrated", "perspective", "importance"])
+@pytest.mark.parametrize("variant", ["contour", "gradient_modulation", "preintegrated", "preintegrated_unshaded",
+                                     "unshaded", "perspective", "importance"])
 def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon, variant):
     vol, truth = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
@@ -216,6 +221,10 @@ def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon,
         kw.update(shading=None, gradient_modulation=True)
     elif variant == "preintegrated":
         kw.update(tf="CT-Bone", preintegrated=True)
+    elif variant == "preintegrated_unshaded":
+        kw.update(tf="CT-Bone", preintegrated=True, shading=None)
+    elif variant == "unshaded":
+        kw.update(shading=None)
     elif variant == "perspective":
         cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64, perspective=True, fov_deg=30)
     else:
@@ -229,9 +238,11 @@ def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon,
 
 
 @needs_fork
-def test_depth_runs_are_taken_only_where_they_pay(colon):
-    """Row bands stay for unshaded DVR, with beta-acceleration, and where an opacity lower bound says
-    most bricks lie behind what stops the rays (the runs behind could not know it)."""
+def test_depth_runs_are_taken_only_where_they_pay(colon, monkeypatch):
+    """Row bands stay with beta-acceleration and where an opacity lower bound says that many bricks
+    lie behind what stops the rays (the runs behind could not know it): above 0.3 of them shaded,
+    above 0.05 unshaded (row bands repeat less work there)."""
+    from voxel_voyage.core.render import shearwarp
     from voxel_voyage.core.render.api import build_mode
     from voxel_voyage.core.render.bricks import brick_grid
 
@@ -241,9 +252,14 @@ def test_depth_runs_are_taken_only_where_they_pay(colon):
     dense = ramp_classifier(-1100, -1050, 1.0, step_edge=True, shading={"enabled": True})  # opaque fog, air too
     base = dict(mode="dvr", step_mm=1.0, processes=2)
     assert "depth_runs" in render(vol, camera=cam, tf=clear, shading="post", **base).stats
-    assert "depth_runs" not in render(vol, camera=cam, tf=clear, shading=None, **base).stats
+    assert "depth_runs" in render(vol, camera=cam, tf=clear, shading=None, **base).stats
     assert "depth_runs" not in render(vol, camera=cam, tf=clear, shading="post", beta=4, **base).stats
     assert "depth_runs" not in render(vol, camera=cam, tf=dense, shading="post", **base).stats
+    assert "depth_runs" not in render(vol, camera=cam, tf=dense, shading=None, **base).stats
+    # the two limits apply apart: an unshaded render takes bands once its own limit is below the share
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)
+    assert "depth_runs" not in render(vol, camera=cam, tf=clear, shading=None, **base).stats
+    assert "depth_runs" in render(vol, camera=cam, tf=clear, shading="post", **base).stats
     grid = brick_grid(vol.voxels, brick=8)
     mode_dense = build_mode("dvr", classifier=dense, shading="post")
     mode_clear = build_mode("dvr", classifier=clear, shading="post")

@@ -253,9 +253,9 @@ def render(volume: Volume, *, camera: Camera | None = None, mode: str = "mip", t
     threads : worker threads of the slice-order engine (default 1: row bands on two threads measured
         0.8-1.0x the one-thread speed on the 2-core bench machine, see docs/accuracy.md)
     processes : forked worker processes of the slice-order engine: they share the slabs for the
-        order-free modes (MIP, MinIP, X-ray, average), runs of consecutive slabs for shaded
-        compositing where few bricks lie behind what surely stops the rays, and one row band each
-        otherwise (see :mod:`.parallel`); None: automatic, up to :data:`~.parallel.AUTO_MAX_PROCESSES` on large
+        order-free modes (MIP, MinIP, X-ray, average), runs of consecutive slabs for compositing
+        where few bricks lie behind what surely stops the rays (at most 30 % shaded, 5 % unshaded),
+        and one row band each otherwise (see :mod:`.parallel`); None: automatic, up to :data:`~.parallel.AUTO_MAX_PROCESSES` on large
         renders where forking is safe (Linux, outside Blender), else 1.  Where the platform cannot
         fork, a number above 1 renders in one process (``stats["processes"]`` says what ran).  The
         workers are kept for the next renders of the same volume object (``stats["kept_workers"]``;

@@ -1636,7 +1636,7 @@ def shear_warp(volume, camera, mode: Mode, *, step_mm: float, region: ClipRegion
         releases the GIL inside its array loops)
     processes : render with this many forked processes instead (see :mod:`.parallel`; overrides
         ``threads``; None: :func:`.parallel.choose_processes` decides): they take slabs from a shared
-        queue in order-free modes (:func:`_run_depth_split`), runs of consecutive slabs in shaded
+        queue in order-free modes (:func:`_run_depth_split`), runs of consecutive slabs in
         compositing where that pays (:func:`_depth_runs_pay`, :func:`_run_depth_chunks`), one row
         band each otherwise
     """
@@ -1919,6 +1919,10 @@ def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> l
 #: stop: with CT-Colon-Wall, 0.7-0.9 of them, they measured 1.13-1.25x the time of row bands;
 #: with CT-Bone, 0.00-0.12, 0.87-0.97x shaded)
 DEPTH_RUNS_MAX_OCCLUDED = 0.3
+#: ... and without gradients, where row bands repeat less (no halo samples): with kept workers, depth
+#: runs measured 0.88-1.00x the time of row bands for CT-Bone (share 0.00-0.04) on the chest CT and the
+#: phantom, 0.90x for CT-Lung (0.00), 1.02x for CT-AAA (0.00), but 1.16x for CT-Muscle (0.19)
+DEPTH_RUNS_MAX_OCCLUDED_UNSHADED = 0.05
 
 
 def _depth_runs_pay(plan, mode, bricks) -> bool:
@@ -1926,22 +1930,29 @@ def _depth_runs_pay(plan, mode, bricks) -> bool:
 
     Row bands repeat the per-plane work and resample a halo tile of rows on each inner side, which
     costs most where gradients are taken (shading, gradient modulation, contours): there depth runs
-    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples
-    and depth runs measured 0.94-1.16x: row bands stay.  And depth runs lose where the rays stop
-    early (see :data:`DEPTH_RUNS_MAX_OCCLUDED`).
+    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples;
+    with kept workers depth runs still measured 0.88-1.00x for CT-Bone, as the stealing of runs
+    evens out what the band cut misjudges.  And depth runs lose where the rays stop early (see
+    :data:`DEPTH_RUNS_MAX_OCCLUDED` and :data:`DEPTH_RUNS_MAX_OCCLUDED_UNSHADED`).
     """
-    if not mode.needs_gradient:
-        return False
     if bricks is None:
-        return mode.termination is None
+        return mode.needs_gradient and mode.termination is None
+    limit = DEPTH_RUNS_MAX_OCCLUDED if mode.needs_gradient else DEPTH_RUNS_MAX_OCCLUDED_UNSHADED
+    return _occluded_share(plan, mode, bricks) <= limit
+
+
+def _occluded_share(plan, mode, bricks) -> float:
+    """``mode.occluded_share`` along the view's principal axis, remembered with the brick grid.
+
+    The grid is kept per voxel array and every render makes its classifier afresh, so the share is
+    found again by the tables' content (5.6 ms of a two-process shaded chest CT render before its
+    workers start).
+    """
     axis = plan.perm[2]
     brick_mm = bricks.brick * float(np.linalg.norm(plan.A[:, axis]))
     fingerprint = getattr(getattr(mode, "cls", None), "fingerprint", None)
     if fingerprint is None:
-        return mode.occluded_share(bricks, axis, plan.sigma, brick_mm) <= DEPTH_RUNS_MAX_OCCLUDED
-    # the grid is kept per voxel array and every render makes its classifier afresh: the share is
-    # remembered with the grid, by the tables' content (5.6 ms of a two-process shaded chest CT render
-    # before its workers start)
+        return mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
     key = (fingerprint, mode.termination, axis, plan.sigma > 0, round(brick_mm, 9))
     with _OCCLUDED_LOCK:
         known = _OCCLUDED_SHARES.setdefault(bricks, {})
@@ -1952,7 +1963,7 @@ def _depth_runs_pay(plan, mode, bricks) -> bool:
             if len(known) > 32:
                 known.clear()
             known[key] = share
-    return share <= DEPTH_RUNS_MAX_OCCLUDED
+    return share
 
 
 #: per brick grid (kept per voxel array by :func:`.bricks.brick_grid`): the occluded shares already found
