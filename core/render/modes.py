@@ -93,7 +93,10 @@ def _ipow(x, p: float):
         base = x
         while n:
             if n & 1:
-                out = base.copy() if out is None else out * base
+                if out is None:
+                    out = base.copy() if base is x else base  # a square made here is ours already
+                else:
+                    out *= base
             n >>= 1
             if n:
                 base = base * base
@@ -817,20 +820,20 @@ class Composite(Mode):
             _scale_channels(sub, factor)
         if self.shading == "post":
             # premultiplied: (a c)(ka + kd |n.l|) + a ks |n.h|**p
-            sp = self.shading_params
+            ka, kd, ks, power = self._shading_terms()
             ndl = ctx.cos_view(sel) if g is None else None
             if ndl is None:
                 if g is None:
                     g = ctx.gradient(sel)
                 ndl, _ = _cos_view(g, ctx.view(sel), need_mag=False)
-            diff = ndl * np.float32(sp.diffuse)
-            diff += np.float32(sp.ambient)
+            diff = ndl * kd
+            diff += ka
             if trans is not None:
                 diff *= trans
             _scale_channels(sub, diff, 3)
-            if sp.specular > 0:
-                spec = _ipow(ndl, sp.specular_power)
-                spec *= np.float32(sp.specular)
+            if ks > 0:
+                spec = _ipow(ndl, power)
+                spec *= ks
                 spec *= sub[:, 3]
                 if trans is not None:
                     spec *= trans
@@ -840,6 +843,18 @@ class Composite(Mode):
             if trans is not None:
                 ch = sub[:, 3]
                 ch *= trans
+
+
+    def _shading_terms(self):
+        """(ambient, diffuse, specular) as float32 and the specular power, made once per mode (a
+        plane's shading makes a dozen calls: small ones cost their set-up, about 1 us each)."""
+        sp = self.shading_params
+        key = (sp.ambient, sp.diffuse, sp.specular, sp.specular_power)
+        hit = self.__dict__.get("_shading_terms_f32")
+        if hit is None or hit[0] != key:
+            hit = self._shading_terms_f32 = (key, (np.float32(sp.ambient), np.float32(sp.diffuse),
+                                                   np.float32(sp.specular), float(sp.specular_power)))
+        return hit[1]
 
 
 class Isosurface(Mode):

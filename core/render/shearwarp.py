@@ -1270,20 +1270,12 @@ class _PlaneContext(SampleContext):
         if plan.perspective:
             return None
         da, db, dm, cm = self._differences(sel)
-        sc = np.asarray(plan.frame_scale, np.float64)
-        v = np.asarray(plan.view_local, np.float64).reshape(3)
-        ca = 1.0 / (2 * self.ka) / float(self.su)
-        cb = 1.0 / (2 * self.kb) / float(self.sv)
-        s2 = float(sc[2]) / float(np.float32(plan.sigma * plan.dp))
-        # g = (ca sc0 da, cb sc1 db, s2 (cm dm - ca dudm da - cb dvdm db)), as _frame_gradient forms it
-        gx, gy = np.float32(ca * sc[0]), np.float32(cb * sc[1])
-        zm = np.float32(float(cm) * s2)
-        za = np.float32(ca * float(plan.dudm) * s2)
-        zb = np.float32(cb * float(plan.dvdm) * s2)
-        dot = da * np.float32(gx * v[0] - za * v[2])
-        t = db * np.float32(gy * v[1] - zb * v[2])
+        gx, gy, zm, za, zb, va, vb, vm = plan.memo(("cos_view", self.ka, self.kb, float(self.su), float(self.sv),
+                                                    float(cm)), lambda: self._cos_view_terms(cm))
+        dot = da * va
+        t = db * vb
         dot += t
-        np.multiply(dm, np.float32(zm * v[2]), out=t)
+        np.multiply(dm, vm, out=t)
         dot += t
         z = dm
         z *= zm
@@ -1305,6 +1297,23 @@ class _PlaneContext(SampleContext):
         c /= da
         np.minimum(c, np.float32(1.0), out=c)
         return c
+
+    def _cos_view_terms(self, cm):
+        """The float32 factors of :meth:`cos_view`: the same for every plane of a render (made once,
+        they save a plane about 20 scalar conversions)."""
+        plan = self.plan
+        sc = np.asarray(plan.frame_scale, np.float64)
+        v = np.asarray(plan.view_local, np.float64).reshape(3)
+        ca = 1.0 / (2 * self.ka) / float(self.su)
+        cb = 1.0 / (2 * self.kb) / float(self.sv)
+        s2 = float(sc[2]) / float(np.float32(plan.sigma * plan.dp))
+        # g = (ca sc0 da, cb sc1 db, s2 (cm dm - ca dudm da - cb dvdm db)), as _frame_gradient forms it
+        gx, gy = np.float32(ca * sc[0]), np.float32(cb * sc[1])
+        zm = np.float32(float(cm) * s2)
+        za = np.float32(ca * float(plan.dudm) * s2)
+        zb = np.float32(cb * float(plan.dvdm) * s2)
+        return (gx, gy, zm, za, zb, np.float32(gx * v[0] - za * v[2]), np.float32(gy * v[1] - zb * v[2]),
+                np.float32(zm * v[2]))
 
     def _frame_gradient(self, sel, da, db, dm):
         """(3, k) gradient in the local frame from the differences along a, b (per intermediate pixel) and m."""
