@@ -844,7 +844,6 @@ class Composite(Mode):
                 ch = sub[:, 3]
                 ch *= trans
 
-
     def _shading_terms(self):
         """(ambient, diffuse, specular) as float32 and the specular power, made once per mode (a
         plane's shading makes a dozen calls: small ones cost their set-up, about 1 us each)."""

@@ -1929,8 +1929,8 @@ def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> l
 #: with CT-Bone, 0.00-0.12, 0.87-0.97x shaded)
 DEPTH_RUNS_MAX_OCCLUDED = 0.3
 #: ... and without gradients, where row bands repeat less (no halo samples): with kept workers, depth
-#: runs measured 0.88-1.00x the time of row bands for CT-Bone (share 0.00-0.04) on the chest CT and the
-#: phantom, 0.90x for CT-Lung (0.00), 1.02x for CT-AAA (0.00), but 1.16x for CT-Muscle (0.19)
+#: runs measured 0.78-1.00x the time of row bands for CT-Bone on the chest CT (share 0.00), 0.95-1.04x on
+#: the phantom (0.04), 0.90x for CT-Lung (0.00), 1.02x for CT-AAA (0.00), but 1.16x for CT-Muscle (0.19)
 DEPTH_RUNS_MAX_OCCLUDED_UNSHADED = 0.05
 
 
@@ -1939,10 +1939,10 @@ def _depth_runs_pay(plan, mode, bricks) -> bool:
 
     Row bands repeat the per-plane work and resample a halo tile of rows on each inner side, which
     costs most where gradients are taken (shading, gradient modulation, contours): there depth runs
-    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples;
-    with kept workers depth runs still measured 0.88-1.00x for CT-Bone, as the stealing of runs
-    evens out what the band cut misjudges.  And depth runs lose where the rays stop early (see
-    :data:`DEPTH_RUNS_MAX_OCCLUDED` and :data:`DEPTH_RUNS_MAX_OCCLUDED_UNSHADED`).
+    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples,
+    but each band still pays the per-plane set-up (about 60 ms of a one-process chest CT render):
+    with kept workers depth runs measured 0.78-1.04x for CT-Bone.  And depth runs lose where the
+    rays stop early (see :data:`DEPTH_RUNS_MAX_OCCLUDED` and :data:`DEPTH_RUNS_MAX_OCCLUDED_UNSHADED`).
     """
     if bricks is None:
         return mode.needs_gradient and mode.termination is None
