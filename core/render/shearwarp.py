@@ -43,7 +43,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-import weakref
 
 import numpy as np
 import scipy.sparse as _sp
@@ -1963,22 +1962,14 @@ def _occluded_share(plan, mode, bricks) -> float:
     if fingerprint is None:
         return mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
     key = (fingerprint, mode.termination, axis, plan.sigma > 0, round(brick_mm, 9))
-    with _OCCLUDED_LOCK:
-        known = _OCCLUDED_SHARES.setdefault(bricks, {})
-        share = known.get(key)
+    known = bricks.__dict__.setdefault("_occluded_shares", {})  # two threads at once: found twice, same value
+    share = known.get(key)
     if share is None:
         share = mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
-        with _OCCLUDED_LOCK:
-            if len(known) > 32:
-                known.clear()
-            known[key] = share
+        if len(known) > 32:
+            known.clear()
+        known[key] = share
     return share
-
-
-#: per brick grid (kept per voxel array by :func:`.bricks.brick_grid`): the occluded shares already found
-_OCCLUDED_SHARES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-_OCCLUDED_LOCK = threading.Lock()
-parallel.renew_lock_in_children(globals(), "_OCCLUDED_LOCK")
 
 
 def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes: int):
