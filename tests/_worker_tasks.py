@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 import numpy as np
 
@@ -75,8 +76,6 @@ def module_lock_free(module_name, lock_name, timeout_s):
 
 def burn_cpu(seconds):
     """Spins for ``seconds`` of this process's CPU time; returns the pid."""
-    import time
-
     end = time.process_time() + seconds
     while time.process_time() < end:
         pass

@@ -182,11 +182,11 @@ def test_shaded_composite_splits_the_depth_between_processes(colon, monkeypatch)
     """Shaded and unshaded DVR hand runs of consecutive slabs to the workers and merge them front to back with
     the over operator: without early termination the image of one process (float rounding); with it,
     rays behind another run may go on a little longer, so pixels move by less than 1 - threshold."""
+    from voxel_voyage.core.render import shearwarp
+
     vol, _ = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
     cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
-    from voxel_voyage.core.render import shearwarp
-
     # this table stops many rays early: unshaded renders would take row bands by themselves
     monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", shearwarp.DEPTH_RUNS_MAX_OCCLUDED)
     for shading, et in (("post", None), ("post", 0.99), (None, None), (None, 0.99)):
