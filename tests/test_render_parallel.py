@@ -209,8 +209,8 @@ def test_shaded_composite_splits_the_depth_between_processes(colon, monkeypatch)
 
 @needs_fork
 @pytest.mark.parametrize("variant", ["contour", "gradient_modulation", "preintegrated", "preintegrated_unshaded",
-                                     "unshaded", "perspective", "importance"])
-def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon, variant):
+                                     "unshaded", "preclassified", "preshaded", "perspective", "importance"])
+def test_depth_runs_of_every_composite_variant_merge_to_the_one_process_image(colon, variant):
     vol, truth = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
     cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
@@ -225,6 +225,8 @@ def test_depth_runs_of_every_gradient_mode_merge_to_the_one_process_image(colon,
         kw.update(tf="CT-Bone", preintegrated=True, shading=None)
     elif variant == "unshaded":
         kw.update(shading=None)
+    elif variant in ("preclassified", "preshaded"):
+        kw.update(classification="pre", shading="pre" if variant == "preshaded" else None)
     elif variant == "perspective":
         cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64, perspective=True, fov_deg=30)
     else:
