@@ -514,6 +514,7 @@ def test_opaque_bounds_hold_every_value_that_looks_up_an_opaque_entry(n, first, 
     cls = make_classifier(rgb=np.full((n, 3), 0.5, np.float32), alpha_per_mm=alpha, hu_min=hu_min,
                           hu_max=hu_min + span, size=n)
     lo, hi = cls.opaque_bounds()
+    assert cls.hull_gapless() == bool(np.all(alpha[first:last + 1] > 0))
     step = span / (n - 1)
     edges = hu_min + (np.arange(-2, n + 2) - 0.5) * step
     v = np.concatenate([rng.uniform(hu_min - span, hu_min + 2 * span, 4000), edges,
@@ -529,6 +530,7 @@ def test_opaque_bounds_hold_every_value_that_looks_up_an_opaque_entry(n, first, 
     clear = make_classifier(rgb=np.zeros((n, 3), np.float32), alpha_per_mm=np.zeros(n, np.float32), hu_min=hu_min,
                             hu_max=hu_min + span, size=n)
     assert clear.opaque_bounds() is None
+    assert clear.hull_gapless()
 
 
 class _Valid:
@@ -665,3 +667,97 @@ def test_the_slice_engines_cos_view_shortcut_equals_the_normalised_gradient(monk
     else:
         assert seen["calls"] > 0
         assert seen["worst"] <= 2e-6
+
+
+# ----------------------------------------------------------------------------- span numbering
+def test_a_blocks_span_numbers_its_items_by_their_place_in_the_plane():
+    """``_value_span`` / ``_pixel_span`` of a block of a C-order plane: item (r, c) at r * step + c;
+    ``_clear_row_gaps`` clears exactly the items between the block's rows."""
+    from voxel_voyage.core.render.modes import _clear_row_gaps, _pixel_span, _value_span
+
+    rng = np.random.default_rng(3)
+    plane = rng.random((9, 13)).astype(np.float32)
+    block = plane[2:7, 3:11]
+    flat, step = _value_span(block)
+    assert step == 13 and flat.shape == ((5 - 1) * 13 + 8,)
+    r, c = np.meshgrid(np.arange(5), np.arange(8), indexing="ij")
+    np.testing.assert_array_equal(flat[(r * step + c).ravel()], block.ravel())
+    acc = rng.random((9, 13, 4)).astype(np.float32)
+    rows, pstep = _pixel_span(acc[2:7, 3:11])
+    assert pstep == 13
+    np.testing.assert_array_equal(rows[(r * step + c).ravel()], acc[2:7, 3:11].reshape(-1, 4))
+    mask = np.ones(flat.shape, bool)
+    _clear_row_gaps(mask, 5, 8, 13)
+    want = np.zeros(flat.shape, bool)
+    want[(r * step + c).ravel()] = True
+    np.testing.assert_array_equal(mask, want)
+    assert _value_span(plane[:, ::2]) is None and _value_span(plane[0]) is None
+    assert _pixel_span(acc[:, :, :3]) is None
+
+
+def _span_renders(monkeypatch, kw, cam, vol, *, span_share=None):
+    """The image with span-numbered samples and with them switched off, and how many planes took spans."""
+    from voxel_voyage.core.render import modes, shearwarp
+
+    taken = {"n": 0}
+    real = modes.Composite._sample_opaque_span
+
+    def spy(self, acc, v, length, ctx):
+        done = real(self, acc, v, length, ctx)
+        taken["n"] += bool(done)
+        return done
+
+    monkeypatch.setattr(modes.Composite, "_sample_opaque_span", spy)
+    if span_share is not None:
+        monkeypatch.setattr(shearwarp, "_SPAN_GRADIENT_SHARE", span_share)
+    with_span = render(vol, camera=cam, **kw).image
+    n = taken["n"]
+    with monkeypatch.context() as m:
+        m.setattr(shearwarp._PlaneContext, "span_context", lambda self: None)
+        without = render(vol, camera=cam, **kw).image
+    return with_span, without, n
+
+
+@pytest.mark.parametrize("case", ["post-shaded", "whole-span differences", "shifted gathers", "gradient opacity",
+                                  "contour", "gap in the hull", "opaque everywhere"])
+def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
+    """Post-classified compositing with gradient effects on span-numbered samples (one index array for
+    selection, lookups, gradients and compositing) gives the image of block-numbered samples bit for
+    bit: shading, gradient opacity and contours, both ways of taking the differences, a table with a
+    clear gap inside its opaque hull (zero-opacity candidates are filtered) and one opaque everywhere
+    (no candidates to gather: the block-numbered path takes it)."""
+    vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
+    shading = {"enabled": True, "ambient": 0.15, "diffuse": 0.7, "specular": 0.3, "specular_power": 12}
+    cls = ramp_classifier(-600, 400, 0.15, shading=shading)
+    kw = dict(mode="dvr", tf=cls, shading="post", engine="shearwarp", processes=1, step_mm=0.7)
+    share = None
+    if case == "whole-span differences":
+        share = 1e9
+    elif case == "shifted gathers":
+        share = 1e-9
+    elif case == "gradient opacity":
+        from voxel_voyage.core.render import make_classifier
+
+        kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=cls.alpha_per_mm, hu_min=cls.hu_min, hu_max=cls.hu_max,
+                                   shading=shading, gradient_factor=lambda g: np.clip(np.asarray(g) / 40.0, 0, 1))
+    elif case == "contour":
+        kw = dict(mode="contour", tf=cls, engine="shearwarp", processes=1, step_mm=0.7)
+    elif case == "gap in the hull":
+        from voxel_voyage.core.render import make_classifier
+
+        a = cls.alpha_per_mm.copy()
+        v = np.linspace(cls.hu_min, cls.hu_max, a.size)
+        a[(v > -200) & (v < 100)] = 0.0
+        gapped = make_classifier(rgb=cls.rgb, alpha_per_mm=a, hu_min=cls.hu_min, hu_max=cls.hu_max, shading=shading)
+        assert not gapped.hull_gapless() and cls.hull_gapless()
+        kw["tf"] = gapped
+    elif case == "opaque everywhere":
+        kw["tf"] = constant_classifier(0.05, shading=shading)
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    with_span, without, n = _span_renders(monkeypatch, kw, cam, vol, span_share=share)
+    np.testing.assert_array_equal(with_span, without)
+    assert np.all(np.isfinite(with_span)) and float(with_span[..., 3].max()) > 0.1
+    if case == "opaque everywhere":
+        assert n == 0
+    else:
+        assert n > 0

@@ -241,6 +241,17 @@ class Classifier:
         self._cache["opaque_bounds"] = hit
         return hit
 
+    def hull_gapless(self) -> bool:
+        """Whether every entry from the first to the last with opacity > 0 has opacity: the values
+        within :meth:`opaque_bounds` then look up clear entries only at its two edges, so a caller
+        may composite them (premultiplied zeros) rather than filter every candidate."""
+        hit = self._cache.get("hull_gapless")
+        if hit is None:
+            nz = np.nonzero(self.alpha_per_mm > 0)[0]
+            hit = bool(nz.size == 0 or np.all(self.alpha_per_mm[nz[0]:nz[-1] + 1] > 0))
+            self._cache["hull_gapless"] = hit
+        return hit
+
     def gradient_factor_lut(self, max_grad: float, size: int = 1024):
         """(scale, table) so that ``table[min(int(g * scale), size-1)]`` approximates the gradient factor."""
         if self.gradient_factor is None:

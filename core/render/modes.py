@@ -82,6 +82,15 @@ class SampleContext:
         """(k,) distance in mm from the ray origin of the samples ``sel``."""
         raise NotImplementedError
 
+    def span_context(self):
+        """A context for the same samples numbered by their place in the memory span of ``v``
+        instead: ``v`` a 2D block of a C-order plane, its sample (r, c) at ``r * step + c`` (``step``
+        the plane's row length), or None where the engine offers no such numbering.
+
+        A mode whose state block has the same row step may then select, look up and composite with
+        one set of indices (no block-to-memory index arithmetic per sample)."""
+        return None
+
 
 def _ipow(x, p: float):
     """x ** p for x in [0, 1]; repeated squaring when p is a small whole number."""
@@ -193,6 +202,40 @@ def _pixel_rows(acc, sel):
     return rows, _block_index(sel, w, step)
 
 
+def _value_span(x):
+    """(flat, step): the memory of a 2D block ``x`` of a C-order plane as one 1D view, the block's
+    item (r, c) at ``r * step + c``; None where ``x`` is no such block."""
+    if x.ndim != 2 or x.shape[0] == 0 or x.shape[1] == 0 or x.strides[1] != x.itemsize \
+            or x.strides[0] % x.itemsize:
+        return None
+    h, w = x.shape
+    step = x.strides[0] // x.itemsize
+    if step < w:
+        return None
+    return as_strided(x, shape=((h - 1) * step + w,), strides=(x.itemsize,)), step
+
+
+def _pixel_span(acc):
+    """(rows, step): the memory of a 2D block ``acc`` (h, w, 4) float32 of 16-byte pixels of a C-order
+    image as (n, 4) rows, pixel (r, c) in row ``r * step + c``; None where ``acc`` is no such block."""
+    if (acc.ndim != 3 or acc.dtype != np.float32 or acc.shape[-1] != 4 or acc.strides[2] != 4
+            or acc.strides[1] != 16 or acc.strides[0] % 16 or acc.shape[0] == 0 or acc.shape[1] == 0):
+        return None
+    h, w = acc.shape[:2]
+    step = acc.strides[0] // 16
+    if step < w:
+        return None
+    return as_strided(acc, shape=((h - 1) * step + w, 4), strides=(16, 4)), step
+
+
+def _clear_row_gaps(mask, h: int, w: int, step: int) -> None:
+    """False, in place, at the items of a span ``mask`` ((h - 1) * step + w,) that lie between the
+    block's rows (columns w .. step - 1 of rows 0 .. h - 2)."""
+    if step > w and h > 1:
+        gaps = as_strided(mask[w:], shape=(h - 1, step - w), strides=(step * mask.itemsize, mask.itemsize))
+        gaps[...] = False
+
+
 def _values_at(x, sel):
     """``x.reshape(-1)[sel]``, without copying ``x`` where it is a 2D block of a larger C-order plane."""
     if x.flags.c_contiguous:
@@ -212,22 +255,30 @@ def _composite_rows(acc, sel, rows, weigh=None) -> None:
     where given, scales the rows by the transmittance ``trans`` itself (and may change them otherwise
     on the way: shading folds its factors into the same passes)."""
     hit = _pixel_rows(acc, sel)
-    if hit is None:
-        at = np.unravel_index(sel, acc.shape[:-1])
-        cur = acc[at]
-    else:
-        flat, idx = hit
-        cur = _take_rows(flat, idx)
+    if hit is not None:
+        _composite_into_rows(hit[0], hit[1], rows, weigh)
+        return
+    at = np.unravel_index(sel, acc.shape[:-1])
+    cur = acc[at]
     trans = np.subtract(np.float32(1.0), cur[:, 3])
     if weigh is None:
         _scale_channels(rows, trans)
     else:
         weigh(rows, trans)
     cur += rows
-    if hit is None:
-        acc[at] = cur
+    acc[at] = cur
+
+
+def _composite_into_rows(flat, idx, rows, weigh=None) -> None:
+    """:func:`_composite_rows` into the rows ``idx`` of an (n, 4) float32 view ``flat`` of the state."""
+    cur = _take_rows(flat, idx)
+    trans = np.subtract(np.float32(1.0), cur[:, 3])
+    if weigh is None:
+        _scale_channels(rows, trans)
     else:
-        _put_rows(flat, idx, cur)
+        weigh(rows, trans)
+    cur += rows
+    _put_rows(flat, idx, cur)
 
 
 def shade_blinn_phong(rgb, grad, view, params: ShadingParams):
@@ -713,6 +764,13 @@ class Composite(Mode):
             return
         else:
             if np.isscalar(length):
+                hit = self._span_candidates(st["rgba"], v) if ctx.valid is None else None
+                if hit is not None:
+                    cand, flat, rows = hit
+                    if cand.size:
+                        _composite_into_rows(rows, cand, _take_rows(self.cls.rgba_at(length),
+                                                                    self._post_index(flat.take(cand)), "clip"))
+                    return
                 cand = self._opaque_candidates(v, ctx)
                 if cand is not None:
                     # only the samples that may have opacity: the others add premultiplied zeros
@@ -736,6 +794,8 @@ class Composite(Mode):
         opacity > 0 are looked up, shaded and composited (the others add premultiplied zeros), so
         the colour rows, weights and sums cost nothing where the transfer function is clear."""
         cls = self.cls
+        if ctx.valid is None and self._sample_opaque_span(acc, v, length, ctx):
+            return
         cand = self._opaque_candidates(v, ctx)
         if cand is None:
             idx = self._post_index(v)
@@ -758,6 +818,73 @@ class Composite(Mode):
             return
         self._shade_rows(sub, sel, ctx)
         _composite_rows(acc, sel, sub)
+
+    def _span_candidates(self, acc, v):
+        """``(cand, values, rows)`` for a block ``v`` and a state block ``acc`` with the same row step:
+        the samples whose values lie within the table's opaque hull, numbered by their place in the
+        memory span of ``v`` (which is their pixel's place in the span ``rows`` of ``acc``, (n, 4)),
+        and the span of ``v`` (1D); ``cand`` empty where no entry has opacity.  None where the
+        blocks do not share a step, the hull covers every value or the candidates are more than
+        :data:`OPAQUE_GATHER_MAX_SHARE` of the block (the block-numbered paths take those).
+
+        Every pass over the block then runs over one contiguous span (a row-by-row pass over a
+        block of a plane pays the iteration per row), and lookups and compositing share one index
+        array (no block-to-memory index arithmetic per sample)."""
+        vs = _value_span(v)
+        ps = _pixel_span(acc) if vs is not None else None
+        if ps is None or vs[1] != ps[1]:
+            return None
+        flat, step = vs
+        bounds = self.cls.opaque_bounds()
+        if bounds is None:
+            return np.empty(0, np.intp), flat, ps[0]  # no entry has opacity
+        lo, hi = bounds
+        if lo == -np.inf and hi == np.inf:
+            return None
+        h, w = v.shape
+        if lo == -np.inf:
+            m = np.logical_not(flat > hi)  # NaN takes the first entry, which is opaque here
+        elif hi == np.inf:
+            m = flat >= lo
+        else:
+            m = flat >= lo
+            m &= flat <= hi
+        _clear_row_gaps(m, h, w, step)
+        cand = np.flatnonzero(m)
+        if cand.size > OPAQUE_GATHER_MAX_SHARE * (h * w):
+            return None
+        return cand, flat, ps[0]
+
+    def _sample_opaque_span(self, acc, v, length, ctx) -> bool:
+        """:meth:`_sample_opaque_only` on span-numbered samples (:meth:`_span_candidates`) where the
+        engine offers that numbering (:meth:`SampleContext.span_context`); False (nothing done)
+        where it does not apply."""
+        sctx = ctx.span_context()
+        if sctx is None:
+            return False
+        hit = self._span_candidates(acc, v)
+        if hit is None:
+            return False
+        cand, flat, rows = hit
+        if cand.size == 0:
+            return True
+        cls = self.cls
+        idx = self._post_index(flat.take(cand))
+        if cls.hull_gapless():
+            sel = cand  # clear candidates (the hull's edges only) add premultiplied zeros
+        else:
+            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+            sel = cand[ok]
+            if sel.size == 0:
+                return True
+            idx = idx[ok]
+        sub = _take_rows(cls.rgba_at(length), idx, "clip")
+        if self.shading == "post" and self._gfac is None and self.contour_exponent is None:
+            _composite_into_rows(rows, sel, sub, lambda r, trans: self._shade_rows(r, sel, sctx, trans))
+            return True
+        self._shade_rows(sub, sel, sctx)
+        _composite_into_rows(rows, sel, sub)
+        return True
 
     def _opaque_candidates(self, v, ctx):
         """Flat indices (C order of ``v``) of the valid samples whose values lie within the table's

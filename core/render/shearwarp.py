@@ -40,6 +40,7 @@ intermediate pixel reduce slabs of voxels directly (no resampling at all).
 
 from __future__ import annotations
 
+import copy
 import math
 import threading
 import time
@@ -1174,11 +1175,24 @@ class _PlaneContext(SampleContext):
         self._pix = pix
         self._c = depth_c
         self.frame = plan.frame  # gradient() and view() components: g_LPS = frame @ g
+        self._span = False  # sel numbers samples by their place in the memory span of the block
+
+    def span_context(self):
+        """This context with ``sel`` numbering the dense block's samples by their place in the
+        memory span of the block (row step: the planes' row length); dense samples laid out like
+        the planes only (``state_transposed``)."""
+        if self._dense is None or not self.state_transposed:
+            return None
+        ctx = copy.copy(self)
+        ctx._span = True
+        return ctx
 
     def _r_index(self, sel):
         if self._dense is None:
             return self._rel[sel]
         w_s, r_off, c_off, _, _ = self._dense
+        if self._span:
+            return sel + (r_off * self.R.shape[1] + c_off)
         r, c = np.divmod(sel, w_s)
         if self.transposed and not self.state_transposed:
             return (c + c_off) * self.R.shape[1] + (r + r_off)
@@ -1206,10 +1220,14 @@ class _PlaneContext(SampleContext):
         R = self.R
         w_s, r_off, c_off, _, _ = self._dense
         h_s = self._block_rows
-        if h_s == 0 or sel.size * _DENSE_GRADIENT_SHARE < h_s * w_s:
+        if h_s == 0:
             return None
         ka, kb = self.ka, self.kb
         if r_off < kb or c_off < ka or r_off + h_s + kb > R.shape[0] or c_off + w_s + ka > R.shape[1]:
+            return None
+        if self._span:
+            return self._span_differences(sel, R, h_s, w_s, r_off, c_off)
+        if sel.size * _DENSE_GRADIENT_SHARE < h_s * w_s:
             return None
         rows = slice(r_off, r_off + h_s)
         cols = slice(c_off, c_off + w_s)
@@ -1217,6 +1235,32 @@ class _PlaneContext(SampleContext):
         db = np.subtract(R[r_off + kb:r_off + kb + h_s, cols], R[r_off - kb:r_off - kb + h_s, cols]).reshape(-1)
         dm = np.subtract(self.Rn[rows, cols], self.Rp[rows, cols]).reshape(-1)
         return da.take(sel), db.take(sel), dm.take(sel)
+
+    def _span_differences(self, sel, R, h_s, w_s, r_off, c_off):
+        """(da, db, dm) at span-numbered ``sel`` (neighbours inside the planes: checked by the caller).
+
+        The span's rows are contiguous in the planes, so a whole-span difference is one pass over
+        contiguous memory (no row-by-row iteration) and picking it at ``sel`` one gather; where the
+        selection is sparse, two gathers from views shifted by the neighbour offset cost less."""
+        nc = R.shape[1]
+        base = r_off * nc + c_off
+        n = (h_s - 1) * nc + w_s
+        ka, kbn = self.ka, self.kb * nc
+        Rf = R.reshape(-1)
+        Pf = self.Rp.reshape(-1)
+        Nf = self.Rn.reshape(-1)
+        if sel.size * _SPAN_GRADIENT_SHARE >= n:
+            da = np.subtract(Rf[base + ka:base + ka + n], Rf[base - ka:base - ka + n]).take(sel)
+            db = np.subtract(Rf[base + kbn:base + kbn + n], Rf[base - kbn:base - kbn + n]).take(sel)
+            dm = np.subtract(Nf[base:base + n], Pf[base:base + n]).take(sel)
+            return da, db, dm
+        da = Rf[base + ka:].take(sel)
+        da -= Rf[base - ka:].take(sel)
+        db = Rf[base + kbn:].take(sel)
+        db -= Rf[base - kbn:].take(sel)
+        dm = Nf[base:].take(sel)
+        dm -= Pf[base:].take(sel)
+        return da, db, dm
 
     def _differences(self, sel):
         """(da, db, dm, dm_scale): the neighbour differences of the samples ``sel`` along a and b (over
@@ -2770,7 +2814,19 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
     """
     ra0, ra1, rb0, rb1 = rect
     ca0, ca1, cb0, cb1 = crect
-    acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
+    if ra0 <= ca0 and ca1 <= ra1 and rb0 <= cb0 and cb1 <= rb1:
+        # the state in the planes' layout (rows as long as theirs): a block of samples and its block
+        # of state then share one row step, so they can share one span numbering of their memory
+        # (_PlaneContext.span_context); the margins outside crect stay untouched
+        oa, ob = ra0, rb0
+        acc_t = {}
+        for k, arr in st.items():
+            full = np.zeros((rb1 - rb0, ra1 - ra0) + arr.shape[2:], arr.dtype)
+            full[cb0 - rb0:cb1 - rb0, ca0 - ra0:ca1 - ra0] = np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)
+            acc_t[k] = full
+    else:
+        oa, ob = ca0, cb0
+        acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
     length = np.float32(plan.delta)
     for m in range(m0, m1):
         vr = plan.valid_rect(m)
@@ -2780,7 +2836,7 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
             continue
         R = plane(m)
         v = R[b0 - rb0:b1 - rb0, a0 - ra0:a1 - ra0]
-        s_loc = {k: arr[b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0] for k, arr in acc_t.items()}
+        s_loc = {k: arr[b0 - ob:b1 - ob, a0 - oa:a1 - oa] for k, arr in acc_t.items()}
         Rp = plane(m - km)
         Rn = plane(m + km)
         ou, su, ov, sv = plan.plane_map(float(plan.P_of(m)))
@@ -2790,11 +2846,14 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += (a1 - a0) * (b1 - b0)
     for k, arr in st.items():
-        arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k], 0, 1)
+        arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k][cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa], 0, 1)
 
 
 #: whole-block gradient differences when at least 1 / this of the block's samples are shaded
 _DENSE_GRADIENT_SHARE = 10
+
+#: whole-span gradient differences (else shifted gathers) when at least 1 / this of a span is shaded
+_SPAN_GRADIENT_SHARE = 4
 
 #: planes resampled per call by :func:`_dense_transposed_slab` (1: one at a time)
 _BATCH_PLANES = 4
