@@ -708,6 +708,7 @@ def _span_renders(monkeypatch, kw, cam, vol, *, span_share=None):
         return done
 
     monkeypatch.setattr(modes.Composite, "_sample_opaque_span", spy)
+    monkeypatch.setattr(shearwarp, "_SHADE_BATCH_PLANES", 1)  # plane by plane (batches: the tests below)
     if span_share is not None:
         monkeypatch.setattr(shearwarp, "_SPAN_GRADIENT_SHARE", span_share)
     with_span = render(vol, camera=cam, **kw).image
@@ -761,3 +762,99 @@ def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
         assert n == 0
     else:
         assert n > 0
+
+
+# ----------------------------------------------------------------------------- batches of planes
+def test_a_batch_clears_exactly_the_positions_outside_its_planes_blocks():
+    """``_PlaneBatch.clear`` against a brute-force mask of every plane's block (an empty plane in
+    between is cleared whole)."""
+    from voxel_voyage.core.render.shearwarp import _PlaneBatch
+
+    batch = object.__new__(_PlaneBatch)
+    n, nb, na = 4, 7, 9
+    batch._shape = (n, nb, na)
+    batch._blocks = {0: (1, 6, 2, 8), 1: (0, 7, 0, 9), 3: (2, 3, 4, 5)}
+    mask = np.ones(n * nb * na, bool)
+    batch.clear(mask)
+    want = np.zeros((n, nb, na), bool)
+    for i, (r0, r1, c0, c1) in batch._blocks.items():
+        want[i, r0:r1, c0:c1] = True
+    np.testing.assert_array_equal(mask.reshape(n, nb, na), want)
+
+
+def test_a_slab_of_planes_resampled_at_once_equals_the_planes_one_by_one(monkeypatch):
+    """``_TransposedPlanes.slab`` fills one array with the batched products: bit for bit the planes
+    the plane-by-plane source gives (``_csr_times`` into a given array adds to its zeros)."""
+    from voxel_voyage.core.render import shearwarp as sw
+    from voxel_voyage.core.render.geometry import clip_region
+
+    vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    seen = []
+    real = sw._dense_gradient_slab_t
+
+    def spy(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect):
+        if isinstance(plane, sw._TransposedPlanes) and not seen:
+            Y = plane.slab(m0 - km, m1 - 1 + km)
+            assert Y is not None and Y.flags.c_contiguous
+            one = sw._TransposedPlanes(plane.plan, plane.blk, rect, {"samples_interpolated": 0})
+            for i, m in enumerate(range(m0 - km, m1 + km)):
+                np.testing.assert_array_equal(Y[i], one(m))
+            seen.append(Y.shape)
+        return real(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect)
+
+    from voxel_voyage.core.render.api import build_mode
+
+    cls = ramp_classifier(-600, 400, 0.15, shading={"enabled": True})
+    mode = build_mode("dvr", classifier=cls, tf=cls, shading="post")
+    monkeypatch.setattr(sw, "_dense_gradient_slab_t", spy)
+    sw.shear_warp(vol, cam, mode, step_mm=0.7, region=clip_region(vol))
+    assert seen
+
+
+@pytest.mark.parametrize("case", ["post-shaded", "gradient opacity", "contour", "gap in the hull", "anisotropic",
+                                  "windows of planes"])
+def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, case):
+    """Samples of several planes selected, looked up and shaded at once, then composited plane by
+    plane (``Composite.sample_planes``), give the plane-by-plane image up to float32 rounding (the
+    transmittance multiplies the shaded colour instead of each shading term)."""
+    from voxel_voyage.core.render import make_classifier, modes, shearwarp
+
+    vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
+    shading = {"enabled": True, "ambient": 0.15, "diffuse": 0.7, "specular": 0.3, "specular_power": 12}
+    cls = ramp_classifier(-600, 400, 0.15, shading=shading)
+    kw = dict(mode="dvr", tf=cls, shading="post", engine="shearwarp", processes=1, step_mm=0.7)
+    if case == "gradient opacity":
+        kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=cls.alpha_per_mm, hu_min=cls.hu_min, hu_max=cls.hu_max,
+                                   shading=shading, gradient_factor=lambda g: np.clip(np.asarray(g) / 40.0, 0, 1))
+    elif case == "contour":
+        kw = dict(mode="contour", tf=cls, engine="shearwarp", processes=1, step_mm=0.7)
+    elif case == "gap in the hull":
+        a = cls.alpha_per_mm.copy()
+        v = np.linspace(cls.hu_min, cls.hu_max, a.size)
+        a[(v > -200) & (v < 100)] = 0.0
+        kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=a, hu_min=cls.hu_min, hu_max=cls.hu_max, shading=shading)
+    elif case == "anisotropic":
+        vol = blob_volume(n=(44, 40, 12), spacing=(0.7, 0.7, 3.0), dtype=np.int16)
+        kw["step_mm"] = 0.4
+    elif case == "windows of planes":
+        # a few planes per window: each window resamples its own neighbour planes
+        monkeypatch.setattr(shearwarp, "SLAB_PLANES_MAX_BYTES", 1)
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    taken = {"n": 0}
+    real = modes.Composite.sample_planes
+
+    def spy(self, state_rows, batch, length):
+        done = real(self, state_rows, batch, length)
+        taken["n"] += bool(done)
+        return done
+
+    monkeypatch.setattr(modes.Composite, "sample_planes", spy)
+    batched = render(vol, camera=cam, **kw)
+    assert taken["n"] > 0
+    with monkeypatch.context() as m:
+        m.setattr(shearwarp, "_SHADE_BATCH_PLANES", 1)
+        one_by_one = render(vol, camera=cam, **kw)
+    np.testing.assert_allclose(batched.image, one_by_one.image, rtol=0, atol=2e-6)
+    assert batched.stats["samples"] == one_by_one.stats["samples"]
+    assert np.all(np.isfinite(batched.image)) and float(batched.image[..., 3].max()) > 0.1

@@ -886,6 +886,56 @@ class Composite(Mode):
         _composite_into_rows(rows, sel, sub)
         return True
 
+    def sample_planes(self, state_rows, batch, length) -> bool:
+        """Post-classified samples of one length with gradient effects on several consecutive planes
+        at once (``batch``: the engine's planes, see ``shearwarp._PlaneBatch``): the samples within
+        the opaque hull are selected, looked up and shaded for all the planes in one set of passes,
+        then composited plane by plane, front to back, into ``state_rows["rgba"]`` ((n, 4) rows of
+        the state, in the planes' layout).  A plane's work then costs a dozen numpy calls instead
+        of some seventy.  False, with nothing done, where this does not apply (no gradients,
+        pre-classified or pre-integrated values, per-sample lengths, or a table opaque for every
+        value: the plane-by-plane paths take those)."""
+        if not (self.needs_gradient and self.value_source == "scalar" and self.pre is None and np.isscalar(length)):
+            return False
+        bounds = self.cls.opaque_bounds()
+        if bounds is None:
+            return True  # no entry has opacity
+        lo, hi = bounds
+        if lo == -np.inf and hi == np.inf:
+            return False
+        flat = batch.values
+        if lo == -np.inf:
+            m = np.logical_not(flat > hi)  # NaN takes the first entry, which is opaque here
+        elif hi == np.inf:
+            m = flat >= lo
+        else:
+            m = flat >= lo
+            m &= flat <= hi
+        batch.clear(m)
+        cand = np.flatnonzero(m)  # however many: the mask is paid for, and the lookups are per candidate
+        if cand.size == 0:
+            return True
+        cls = self.cls
+        idx = self._post_index(flat.take(cand))
+        if cls.hull_gapless():
+            sel = cand  # clear candidates (the hull's edges only) add premultiplied zeros
+        else:
+            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+            sel = cand[ok]
+            if sel.size == 0:
+                return True
+            idx = idx[ok]
+        sub = _take_rows(cls.rgba_at(length), idx, "clip")
+        self._shade_rows(sub, sel, batch.ctx)
+        rows = state_rows["rgba"]
+        starts = batch.starts
+        cuts = np.searchsorted(sel, starts)
+        for n in range(starts.size - 1):
+            i0, i1 = int(cuts[n]), int(cuts[n + 1])
+            if i1 > i0:
+                _composite_into_rows(rows, sel[i0:i1] - starts[n], sub[i0:i1])
+        return True
+
     def _opaque_candidates(self, v, ctx):
         """Flat indices (C order of ``v``) of the valid samples whose values lie within the table's
         opaque hull (:meth:`Classifier.opaque_bounds`), or None where that leaves more than

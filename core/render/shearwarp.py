@@ -930,14 +930,20 @@ def _spmm_kernel():
 _SPMM = _spmm_kernel()
 
 
-def _csr_times(indptr, indices, data, n_cols: int, dense: np.ndarray) -> np.ndarray:
-    """``csr_matrix((data, indices, indptr), (len(indptr) - 1, n_cols)) @ dense`` as float32 (rows, k)."""
+def _csr_times(indptr, indices, data, n_cols: int, dense: np.ndarray, out=None) -> np.ndarray:
+    """``csr_matrix((data, indices, indptr), (len(indptr) - 1, n_cols)) @ dense`` as float32 (rows, k),
+    into ``out`` where given (C-contiguous float32 (rows, k), all zeros: the kernel adds to it)."""
     n_rows = indptr.size - 1
     if _SPMM is None:
-        return np.asarray(_sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols)) @ dense)
+        res = np.asarray(_sp.csr_matrix((data, indices, indptr), shape=(n_rows, n_cols)) @ dense)
+        if out is None:
+            return res
+        out[...] = res
+        return out
     dense = np.ascontiguousarray(dense, dtype=np.float32)
-    out = np.zeros((n_rows, dense.shape[1]), np.float32)
-    _SPMM(n_rows, n_cols, dense.shape[1], indptr, indices, data, dense.ravel(), out.ravel())
+    if out is None:
+        out = np.zeros((n_rows, dense.shape[1]), np.float32)
+    _SPMM(n_rows, n_cols, dense.shape[1], indptr, indices, data, dense.ravel(), out.reshape(-1))
     return out
 
 
@@ -1026,9 +1032,10 @@ class _PreparedPlanes:
         self._flat = data.reshape(nk * nu, nv)
         self._na, self._nb, self._nkuv = na, nb, (nk, nu, nv)
 
-    def resample(self, n0: int, n1: int, sub=None) -> np.ndarray:
+    def resample(self, n0: int, n1: int, sub=None, out=None) -> np.ndarray:
         """Planes ``ms[n0:n1]`` over ``rect``, transposed: C-order (n1 - n0, nb, na); or over the part
-        ``sub`` = (a0, a1, b0, b1) of ``rect`` (offsets within it): (n1 - n0, b1 - b0, a1 - a0)."""
+        ``sub`` = (a0, a1, b0, b1) of ``rect`` (offsets within it): (n1 - n0, b1 - b0, a1 - a0).
+        ``out``: a C-contiguous float32 array of zeros of that shape to fill instead of a new one."""
         q = n1 - n0
         nk, nu, nv = self._nkuv
         if sub is None:
@@ -1046,7 +1053,7 @@ class _PreparedPlanes:
         np.add(iv, (np.arange(q, dtype=np.int32) * np.int32(nc) - np.int32(c0))[:, None], out=cv[..., 0])
         np.add(cv[..., 0], 1, out=cv[..., 1])
         return _csr_times(_indptr(q * nb, 2), cv.reshape(-1), np.ascontiguousarray(wv).reshape(-1), q * nc,
-                          Xt.reshape(q * nc, na)).reshape(q, nb, na)
+                          Xt.reshape(q * nc, na), None if out is None else out.reshape(q * nb, na)).reshape(q, nb, na)
 
 
 def _resample_t_batch(plan: ShearWarpPlan, blk: _Block, ms, rect):
@@ -2828,25 +2835,148 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         oa, ob = ca0, cb0
         acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
     length = np.float32(plan.delta)
+    todo = []
     for m in range(m0, m1):
         vr = plan.valid_rect(m)
         a0, a1 = max(vr[0], ca0), min(vr[1], ca1)
         b0, b1 = max(vr[2], cb0), min(vr[3], cb1)
-        if a1 <= a0 or b1 <= b0:
-            continue
-        R = plane(m)
+        if a1 > a0 and b1 > b0:
+            todo.append((m, a0, a1, b0, b1))
+
+    def one_plane(m, a0, a1, b0, b1, R, Rp, Rn):
         v = R[b0 - rb0:b1 - rb0, a0 - ra0:a1 - ra0]
         s_loc = {k: arr[b0 - ob:b1 - ob, a0 - oa:a1 - oa] for k, arr in acc_t.items()}
-        Rp = plane(m - km)
-        Rn = plane(m + km)
         ou, su, ov, sv = plan.plane_map(float(plan.P_of(m)))
         ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
                             dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True,
                             block_rows=b1 - b0)
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += (a1 - a0) * (b1 - b0)
+
+    batched = (todo and oa == ra0 and ob == rb0 and _SHADE_BATCH_PLANES > 1 and hasattr(plane, "slab")
+               and hasattr(mode, "sample_planes"))
+    if not batched:
+        for m, a0, a1, b0, b1 in todo:
+            one_plane(m, a0, a1, b0, b1, plane(m), plane(m - km), plane(m + km))
+    else:
+        state_rows = {k: arr.reshape((-1,) + arr.shape[2:]) for k, arr in acc_t.items()}
+        # windows of planes small enough to hold at once (each resamples its own -+km neighbours)
+        per_plane = 4 * (rb1 - rb0) * (ra1 - ra0)
+        span = max(_SHADE_BATCH_PLANES, int(SLAB_PLANES_MAX_BYTES // per_plane) - 2 * km)
+        w0 = 0
+        while w0 < len(todo):
+            w1 = w0 + 1
+            while w1 < len(todo) and todo[w1][0] < todo[w0][0] + span:
+                w1 += 1
+            window = todo[w0:w1]
+            m_base = window[0][0] - km
+            Y = plane.slab(m_base, window[-1][0] + km)
+            i = 0
+            while i < len(window):
+                j = i + 1
+                while j < len(window) and window[j][0] < window[i][0] + _SHADE_BATCH_PLANES:
+                    j += 1
+                batch = None if Y is None else _PlaneBatch(plan, G, Y, m_base, window[i:j], rect, km)
+                if batch is not None and batch.ok and mode.sample_planes(state_rows, batch, length):
+                    stats["samples"] += batch.n_valid
+                else:
+                    for m, a0, a1, b0, b1 in window[i:j]:
+                        if Y is None:
+                            one_plane(m, a0, a1, b0, b1, plane(m), plane(m - km), plane(m + km))
+                        else:
+                            one_plane(m, a0, a1, b0, b1, Y[m - m_base], Y[m - km - m_base], Y[m + km - m_base])
+                i = j
+            w0 = w1
     for k, arr in st.items():
         arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k][cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa], 0, 1)
+
+
+#: planes whose samples :meth:`.Composite.sample_planes` selects, looks up and shades at once
+#: (then composites plane by plane); 1: plane by plane throughout (chest CT, CT-Bone shaded: 4 planes
+#: 0.91x the time of 1, 8 planes 0.98x)
+_SHADE_BATCH_PLANES = 4
+
+#: the most memory the planes of a slab held at once for batches take (:meth:`_TransposedPlanes.slab`):
+#: a slab's planes go in windows of at most this many bytes, each with its own -+km neighbours
+SLAB_PLANES_MAX_BYTES = 64 << 20
+
+
+class _PlaneBatch:
+    """Consecutive planes of one slab-order array ``Y`` (:meth:`_TransposedPlanes.slab`), for a mode
+    to select, look up and shade their samples at once (:meth:`.Composite.sample_planes`).
+
+    ``values``: the planes' memory as one 1D span, a sample of plane n at row r, column c at
+    ``starts[n] + r * na + c`` (the planes' layout is the state's, so ``position - starts[n]`` is
+    its pixel's row in the state); ``clear(mask)`` sets False every position outside the planes'
+    sample blocks; ``ctx`` takes gradients of span-numbered samples from fixed neighbour offsets;
+    ``n_valid``: the samples of the blocks.  ``ok`` is False where a block reaches the planes' edge
+    (its neighbours would wrap): the planes then go one by one.
+    """
+
+    def __init__(self, plan, G, Y, m_base: int, items, rect, km: int):
+        ra0, ra1, rb0, rb1 = rect
+        nb, na = Y.shape[1:]
+        ps = nb * na
+        m_first, m_last = items[0][0], items[-1][0]
+        ou, su, ov, sv = plan.plane_map(float(plan.P_of(m_first)))
+        self.ctx = _SlabSpanContext(plan, G, su, sv, km, Y, (m_first - m_base) * ps, na)
+        ka, kb = self.ctx.ka, self.ctx.kb
+        self.ok = all(b0 - rb0 >= kb and a0 - ra0 >= ka and b1 - rb0 + kb <= nb and a1 - ra0 + ka <= na
+                      for _, a0, a1, b0, b1 in items)
+        n = m_last - m_first + 1
+        self.starts = np.arange(n + 1, dtype=np.intp) * ps
+        base = (m_first - m_base) * ps
+        self.values = Y.reshape(-1)[base:base + n * ps]
+        self.n_valid = sum((a1 - a0) * (b1 - b0) for _, a0, a1, b0, b1 in items)
+        self._blocks = {m - m_first: (b0 - rb0, b1 - rb0, a0 - ra0, a1 - ra0) for m, a0, a1, b0, b1 in items}
+        self._shape = (n, nb, na)
+
+    def clear(self, mask) -> None:
+        """False, in place, at the positions of the span ``mask`` outside every plane's block."""
+        n, nb, na = self._shape
+        planes = mask.reshape(n, nb, na)
+        for i in range(n):
+            blk = self._blocks.get(i)
+            P = planes[i]
+            if blk is None:
+                P[...] = False
+                continue
+            r0, r1, c0, c1 = blk
+            P[:r0] = False
+            P[r1:] = False
+            if c0 > 0:
+                P[r0:r1, :c0] = False
+            if c1 < na:
+                P[r0:r1, c1:] = False
+
+
+class _SlabSpanContext(_PlaneContext):
+    """Gradients of span-numbered samples of consecutive planes of one array ``Y``: ``sel`` counts
+    from ``base`` in its memory, and the neighbours along a, b and m lie ka, kb rows and km planes
+    away (parallel rays: every plane has the same scales)."""
+
+    def __init__(self, plan, G, su, sv, km, Y, base: int, na: int):
+        super().__init__(plan, G, None, None, None, su, sv, None, km)
+        self._Yf = Y.reshape(-1)
+        self._base = int(base)
+        self._offsets = (self.ka, self.kb * int(na), int(km) * int(Y.shape[1]) * int(Y.shape[2]))
+
+    def span_context(self):
+        return self
+
+    def _differences(self, sel):
+        Yf, b = self._Yf, self._base
+        oa, ob, om = self._offsets
+        da = Yf[b + oa:].take(sel)
+        da -= Yf[b - oa:].take(sel)
+        db = Yf[b + ob:].take(sel)
+        db -= Yf[b - ob:].take(sel)
+        dm = Yf[b + om:].take(sel)
+        dm -= Yf[b - om:].take(sel)
+        return da, db, dm, np.float32(0.5) / np.float32(self.km)
+
+    def _p_index(self, sel):
+        raise NotImplementedError("span-numbered samples of parallel rays only")
 
 
 #: whole-block gradient differences when at least 1 / this of the block's samples are shaded
@@ -2931,6 +3061,26 @@ class _TransposedPlanes:
         self.keep = int(keep)  # planes below m - keep are dropped (gradients reuse m -+ km)
         self.cache = {}
         self.wanted = None
+
+    def slab(self, m_first: int, m_last: int):
+        """Planes ``m_first .. m_last`` in one C-order array (n, nb, na), resampled
+        ``_BATCH_PLANES`` at a time straight into it (the same products, so the same values as
+        one by one), or None where they do not take the batched sparse path.  One span of memory
+        then holds a run of planes and their neighbours: a sample's neighbours along a, b and m lie
+        at fixed offsets from it."""
+        ms = list(range(int(m_first), int(m_last) + 1))
+        if not ms:
+            return None
+        prep = _PreparedPlanes(self.plan, self.blk, ms, self.rect)
+        if not prep.ok:
+            return None
+        a0, a1, b0, b1 = self.rect
+        Y = np.zeros((len(ms), b1 - b0, a1 - a0), np.float32)
+        for i in range(0, len(ms), _BATCH_PLANES):
+            j = min(i + _BATCH_PLANES, len(ms))
+            prep.resample(i, j, out=Y[i:j])
+        self.stats["samples_interpolated"] += Y.size
+        return Y
 
     def want(self, ms):
         """The planes the slab will ask for, in order (batches are cut from this list)."""
