@@ -770,10 +770,10 @@ def test_a_batch_clears_exactly_the_positions_outside_its_planes_blocks():
     between is cleared whole)."""
     from voxel_voyage.core.render.shearwarp import _PlaneBatch
 
-    batch = object.__new__(_PlaneBatch)
     n, nb, na = 4, 7, 9
-    batch._shape = (n, nb, na)
-    batch._blocks = {0: (1, 6, 2, 8), 1: (0, 7, 0, 9), 3: (2, 3, 4, 5)}
+    blocks = {0: (1, 6, 2, 8), 1: (0, 7, 0, 9), 3: (2, 3, 4, 5)}
+    batch = _PlaneBatch(np.zeros((n, nb, na), np.float32), blocks)
+    assert batch.n_valid == 5 * 6 + 7 * 9 + 1 and batch.starts.tolist() == [0, 63, 126, 189, 252]
     mask = np.ones(n * nb * na, bool)
     batch.clear(mask)
     want = np.zeros((n, nb, na), bool)

@@ -895,7 +895,8 @@ class Composite(Mode):
         of some seventy.  False, with nothing done, where this does not apply (no gradients,
         pre-classified or pre-integrated values, per-sample lengths, or a table opaque for every
         value: the plane-by-plane paths take those)."""
-        if not (self.needs_gradient and self.value_source == "scalar" and self.pre is None and np.isscalar(length)):
+        if not (self.needs_gradient and self.value_source == "scalar" and self.pre is None and np.isscalar(length)
+                and batch.ctx is not None):
             return False
         bounds = self.cls.opaque_bounds()
         if bounds is None:

@@ -2876,8 +2876,8 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
                 j = i + 1
                 while j < len(window) and window[j][0] < window[i][0] + _SHADE_BATCH_PLANES:
                     j += 1
-                batch = None if Y is None else _PlaneBatch(plan, G, Y, m_base, window[i:j], rect, km)
-                if batch is not None and batch.ok and mode.sample_planes(state_rows, batch, length):
+                batch = None if Y is None else _gradient_batch(plan, G, Y, m_base, window[i:j], rect, km)
+                if batch is not None and mode.sample_planes(state_rows, batch, length):
                     stats["samples"] += batch.n_valid
                 else:
                     for m, a0, a1, b0, b1 in window[i:j]:
@@ -2902,33 +2902,23 @@ SLAB_PLANES_MAX_BYTES = 64 << 20
 
 
 class _PlaneBatch:
-    """Consecutive planes of one slab-order array ``Y`` (:meth:`_TransposedPlanes.slab`), for a mode
-    to select, look up and shade their samples at once (:meth:`.Composite.sample_planes`).
+    """Consecutive planes of one C-order array (n, nb, na), for a mode to select, look up (and
+    shade) their samples at once (:meth:`.Composite.sample_planes`), then composite plane by plane.
 
-    ``values``: the planes' memory as one 1D span, a sample of plane n at row r, column c at
-    ``starts[n] + r * na + c`` (the planes' layout is the state's, so ``position - starts[n]`` is
-    its pixel's row in the state); ``clear(mask)`` sets False every position outside the planes'
-    sample blocks; ``ctx`` takes gradients of span-numbered samples from fixed neighbour offsets;
-    ``n_valid``: the samples of the blocks.  ``ok`` is False where a block reaches the planes' edge
-    (its neighbours would wrap): the planes then go one by one.
+    ``values``: the planes' memory as one 1D span, a sample of plane i at row r, column c at
+    ``starts[i] + r * na + c``; the state has the planes' layout, so that sample's pixel is row
+    ``position - starts[i]`` of the state; ``clear(mask)`` sets False every position outside the
+    planes' sample ``blocks`` ({plane: (r0, r1, c0, c1)}); ``ctx`` takes gradients of span-numbered
+    samples; ``n_valid``: the samples of the blocks.
     """
 
-    def __init__(self, plan, G, Y, m_base: int, items, rect, km: int):
-        ra0, ra1, rb0, rb1 = rect
-        nb, na = Y.shape[1:]
-        ps = nb * na
-        m_first, m_last = items[0][0], items[-1][0]
-        ou, su, ov, sv = plan.plane_map(float(plan.P_of(m_first)))
-        self.ctx = _SlabSpanContext(plan, G, su, sv, km, Y, (m_first - m_base) * ps, na)
-        ka, kb = self.ctx.ka, self.ctx.kb
-        self.ok = all(b0 - rb0 >= kb and a0 - ra0 >= ka and b1 - rb0 + kb <= nb and a1 - ra0 + ka <= na
-                      for _, a0, a1, b0, b1 in items)
-        n = m_last - m_first + 1
-        self.starts = np.arange(n + 1, dtype=np.intp) * ps
-        base = (m_first - m_base) * ps
-        self.values = Y.reshape(-1)[base:base + n * ps]
-        self.n_valid = sum((a1 - a0) * (b1 - b0) for _, a0, a1, b0, b1 in items)
-        self._blocks = {m - m_first: (b0 - rb0, b1 - rb0, a0 - ra0, a1 - ra0) for m, a0, a1, b0, b1 in items}
+    def __init__(self, planes, blocks, *, ctx=None):
+        n, nb, na = planes.shape
+        self.values = planes.reshape(-1)
+        self.starts = np.arange(n + 1, dtype=np.intp) * (nb * na)
+        self.ctx = ctx
+        self.n_valid = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in blocks.values())
+        self._blocks = blocks
         self._shape = (n, nb, na)
 
     def clear(self, mask) -> None:
@@ -2948,6 +2938,24 @@ class _PlaneBatch:
                 P[r0:r1, :c0] = False
             if c1 < na:
                 P[r0:r1, c1:] = False
+
+
+def _gradient_batch(plan, G, Y, m_base: int, items, rect, km: int):
+    """A :class:`_PlaneBatch` of the planes of ``items`` ((m, a0, a1, b0, b1), consecutive m) in the
+    slab-order array ``Y`` (plane m at ``Y[m - m_base]``, its -+km neighbours inside), with a
+    gradient context; None where a block reaches the planes' edge (its neighbours would wrap)."""
+    ra0, ra1, rb0, rb1 = rect
+    nb, na = Y.shape[1:]
+    ps = nb * na
+    m_first, m_last = items[0][0], items[-1][0]
+    ou, su, ov, sv = plan.plane_map(float(plan.P_of(m_first)))
+    ctx = _SlabSpanContext(plan, G, su, sv, km, Y, (m_first - m_base) * ps, na)
+    ka, kb = ctx.ka, ctx.kb
+    if not all(b0 - rb0 >= kb and a0 - ra0 >= ka and b1 - rb0 + kb <= nb and a1 - ra0 + ka <= na
+               for _, a0, a1, b0, b1 in items):
+        return None
+    blocks = {m - m_first: (b0 - rb0, b1 - rb0, a0 - ra0, a1 - ra0) for m, a0, a1, b0, b1 in items}
+    return _PlaneBatch(Y[m_first - m_base:m_last - m_base + 1], blocks, ctx=ctx)
 
 
 class _SlabSpanContext(_PlaneContext):
