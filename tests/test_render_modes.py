@@ -813,11 +813,11 @@ def test_a_slab_of_planes_resampled_at_once_equals_the_planes_one_by_one(monkeyp
 
 
 @pytest.mark.parametrize("case", ["post-shaded", "gradient opacity", "contour", "gap in the hull", "anisotropic",
-                                  "windows of planes"])
+                                  "windows of planes", "unshaded"])
 def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, case):
     """Samples of several planes selected, looked up and shaded at once, then composited plane by
     plane (``Composite.sample_planes``), give the plane-by-plane image up to float32 rounding (the
-    transmittance multiplies the shaded colour instead of each shading term)."""
+    transmittance multiplies the shaded colour instead of each shading term); unshaded, bit for bit."""
     from voxel_voyage.core.render import make_classifier, modes, shearwarp
 
     vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
@@ -837,6 +837,8 @@ def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, cas
     elif case == "anisotropic":
         vol = blob_volume(n=(44, 40, 12), spacing=(0.7, 0.7, 3.0), dtype=np.int16)
         kw["step_mm"] = 0.4
+    elif case == "unshaded":
+        kw["shading"] = None
     elif case == "windows of planes":
         # a few planes per window: each window resamples its own neighbour planes
         monkeypatch.setattr(shearwarp, "SLAB_PLANES_MAX_BYTES", 1)
@@ -854,7 +856,10 @@ def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, cas
     assert taken["n"] > 0
     with monkeypatch.context() as m:
         m.setattr(shearwarp, "_SHADE_BATCH_PLANES", 1)
+        m.setattr(shearwarp, "UNSHADED_PLANE_BATCHES", False)
         one_by_one = render(vol, camera=cam, **kw)
+    if case == "unshaded":
+        np.testing.assert_array_equal(batched.image, one_by_one.image)  # the same passes in the same order
     np.testing.assert_allclose(batched.image, one_by_one.image, rtol=0, atol=2e-6)
     assert batched.stats["samples"] == one_by_one.stats["samples"]
     assert np.all(np.isfinite(batched.image)) and float(batched.image[..., 3].max()) > 0.1

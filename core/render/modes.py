@@ -887,16 +887,16 @@ class Composite(Mode):
         return True
 
     def sample_planes(self, state_rows, batch, length) -> bool:
-        """Post-classified samples of one length with gradient effects on several consecutive planes
-        at once (``batch``: the engine's planes, see ``shearwarp._PlaneBatch``): the samples within
-        the opaque hull are selected, looked up and shaded for all the planes in one set of passes,
-        then composited plane by plane, front to back, into ``state_rows["rgba"]`` ((n, 4) rows of
-        the state, in the planes' layout).  A plane's work then costs a dozen numpy calls instead
-        of some seventy.  False, with nothing done, where this does not apply (no gradients,
-        pre-classified or pre-integrated values, per-sample lengths, or a table opaque for every
-        value: the plane-by-plane paths take those)."""
-        if not (self.needs_gradient and self.value_source == "scalar" and self.pre is None and np.isscalar(length)
-                and batch.ctx is not None):
+        """Post-classified samples of one length on several consecutive planes at once (``batch``:
+        the engine's planes, see ``shearwarp._PlaneBatch``): the samples within the opaque hull are
+        selected, looked up and (with gradient effects) shaded for all the planes in one set of
+        passes, then composited plane by plane, front to back, into ``state_rows["rgba"]`` ((n, 4)
+        rows of the state).  A shaded plane's work then costs a dozen numpy calls instead of some
+        seventy.  False, with nothing done, where this does not apply (gradient effects without a
+        gradient context, pre-classified or pre-integrated values, per-sample lengths, or a table
+        opaque for every value: the plane-by-plane paths take those)."""
+        if not (self.value_source == "scalar" and self.pre is None and np.isscalar(length)
+                and (batch.ctx is not None or not self.needs_gradient)):
             return False
         bounds = self.cls.opaque_bounds()
         if bounds is None:
@@ -927,14 +927,15 @@ class Composite(Mode):
                 return True
             idx = idx[ok]
         sub = _take_rows(cls.rgba_at(length), idx, "clip")
-        self._shade_rows(sub, sel, batch.ctx)
+        if self.needs_gradient:
+            self._shade_rows(sub, sel, batch.ctx)
         rows = state_rows["rgba"]
         starts = batch.starts
         cuts = np.searchsorted(sel, starts)
         for n in range(starts.size - 1):
             i0, i1 = int(cuts[n]), int(cuts[n + 1])
             if i1 > i0:
-                _composite_into_rows(rows, sel[i0:i1] - starts[n], sub[i0:i1])
+                _composite_into_rows(rows, sel[i0:i1] - (int(starts[n]) - batch.state_shift), sub[i0:i1])
         return True
 
     def _opaque_candidates(self, v, ctx):

@@ -2896,6 +2896,10 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
 #: 0.91x the time of 1, 8 planes 0.98x)
 _SHADE_BATCH_PLANES = 4
 
+#: unshaded compositing of a resampled batch of planes (``_BATCH_PLANES``) at once as well (chest CT,
+#: CT-Bone: 0.96x the time, the phantom 0.99x; a 32² render of the same planes 0.75x)
+UNSHADED_PLANE_BATCHES = True
+
 #: the most memory the planes of a slab held at once for batches take (:meth:`_TransposedPlanes.slab`):
 #: a slab's planes go in windows of at most this many bytes, each with its own -+km neighbours
 SLAB_PLANES_MAX_BYTES = 64 << 20
@@ -2906,16 +2910,18 @@ class _PlaneBatch:
     shade) their samples at once (:meth:`.Composite.sample_planes`), then composite plane by plane.
 
     ``values``: the planes' memory as one 1D span, a sample of plane i at row r, column c at
-    ``starts[i] + r * na + c``; the state has the planes' layout, so that sample's pixel is row
-    ``position - starts[i]`` of the state; ``clear(mask)`` sets False every position outside the
-    planes' sample ``blocks`` ({plane: (r0, r1, c0, c1)}); ``ctx`` takes gradients of span-numbered
-    samples; ``n_valid``: the samples of the blocks.
+    ``starts[i] + r * na + c``; the state's rows are as long as the planes', so that sample's pixel
+    is row ``position - starts[i] + state_shift`` of the state; ``clear(mask)`` sets False every
+    position outside the planes' sample ``blocks`` ({plane: (r0, r1, c0, c1)}); ``ctx`` takes
+    gradients of span-numbered samples (None: the mode must need none); ``n_valid``: the samples of
+    the blocks.
     """
 
-    def __init__(self, planes, blocks, *, ctx=None):
+    def __init__(self, planes, blocks, *, ctx=None, state_shift: int = 0):
         n, nb, na = planes.shape
         self.values = planes.reshape(-1)
         self.starts = np.arange(n + 1, dtype=np.intp) * (nb * na)
+        self.state_shift = int(state_shift)
         self.ctx = ctx
         self.n_valid = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in blocks.values())
         self._blocks = blocks
@@ -3031,16 +3037,25 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
         if a1 > a0 and b1 > b0:
             todo.append((m, a0, a1, b0, b1))
     prep = _PreparedPlanes(plan, blk, [t[0] for t in todo], crect) if _BATCH_PLANES > 1 else None
+    batched = UNSHADED_PLANE_BATCHES and hasattr(mode, "sample_planes")
+    state_rows = {k: arr.reshape((-1,) + arr.shape[2:]) for k, arr in acc_t.items()} if batched else None
     for c in range(0, len(todo), _BATCH_PLANES):
         chunk = todo[c:c + _BATCH_PLANES]
         Y = None
         if prep is not None and prep.ok:
             # only the union of the batch's valid rectangles (the planes' rectangles drift along a slab)
-            # (oblique MIP: 7 % fewer samples resampled, bit-identical)
-            ua0, ua1 = min(t[1] for t in chunk), max(t[2] for t in chunk)
+            # (oblique MIP: 7 % fewer samples resampled, bit-identical); for a batch, whole rows of the
+            # state (0.2 % more samples resampled), so a sample's place gives its pixel's by one offset
+            ua0, ua1 = (ca0, ca1) if batched else (min(t[1] for t in chunk), max(t[2] for t in chunk))
             ub0, ub1 = min(t[3] for t in chunk), max(t[4] for t in chunk)
             Y = prep.resample(c, c + len(chunk), (ua0 - ca0, ua1 - ca0, ub0 - cb0, ub1 - cb0))
             stats["samples_interpolated"] += Y.size
+            if batched:
+                blocks = {n: (b0 - ub0, b1 - ub0, a0 - ca0, a1 - ca0) for n, (m, a0, a1, b0, b1) in enumerate(chunk)}
+                batch = _PlaneBatch(Y, blocks, state_shift=(ub0 - cb0) * (ca1 - ca0))
+                if mode.sample_planes(state_rows, batch, length):
+                    stats["samples"] += batch.n_valid
+                    continue
         for n, (m, a0, a1, b0, b1) in enumerate(chunk):
             if Y is None:
                 R = _resample_t(plan, blk, m, (a0, a1, b0, b1))
