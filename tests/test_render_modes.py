@@ -719,33 +719,22 @@ def _span_renders(monkeypatch, kw, cam, vol, *, span_share=None):
     return with_span, without, n
 
 
-@pytest.mark.parametrize("case", ["post-shaded", "whole-span differences", "shifted gathers", "gradient opacity",
-                                  "contour", "gap in the hull", "opaque everywhere"])
-def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
-    """Post-classified compositing with gradient effects on span-numbered samples (one index array for
-    selection, lookups, gradients and compositing) gives the image of block-numbered samples bit for
-    bit: shading, gradient opacity and contours, both ways of taking the differences, a table with a
-    clear gap inside its opaque hull (zero-opacity candidates are filtered) and one opaque everywhere
-    (no candidates to gather: the block-numbered path takes it)."""
+def _gradient_case(case):
+    """(volume, render keywords) of the blob with a shaded ramp table, changed for ``case``: "gradient
+    opacity", "contour", "gap in the hull" (a clear gap inside the opaque hull), "opaque everywhere"
+    or "anisotropic"; any other case keeps them."""
+    from voxel_voyage.core.render import make_classifier
+
     vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
     shading = {"enabled": True, "ambient": 0.15, "diffuse": 0.7, "specular": 0.3, "specular_power": 12}
     cls = ramp_classifier(-600, 400, 0.15, shading=shading)
     kw = dict(mode="dvr", tf=cls, shading="post", engine="shearwarp", processes=1, step_mm=0.7)
-    share = None
-    if case == "whole-span differences":
-        share = 1e9
-    elif case == "shifted gathers":
-        share = 1e-9
-    elif case == "gradient opacity":
-        from voxel_voyage.core.render import make_classifier
-
+    if case == "gradient opacity":
         kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=cls.alpha_per_mm, hu_min=cls.hu_min, hu_max=cls.hu_max,
                                    shading=shading, gradient_factor=lambda g: np.clip(np.asarray(g) / 40.0, 0, 1))
     elif case == "contour":
         kw = dict(mode="contour", tf=cls, engine="shearwarp", processes=1, step_mm=0.7)
     elif case == "gap in the hull":
-        from voxel_voyage.core.render import make_classifier
-
         a = cls.alpha_per_mm.copy()
         v = np.linspace(cls.hu_min, cls.hu_max, a.size)
         a[(v > -200) & (v < 100)] = 0.0
@@ -754,6 +743,26 @@ def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
         kw["tf"] = gapped
     elif case == "opaque everywhere":
         kw["tf"] = constant_classifier(0.05, shading=shading)
+    elif case == "anisotropic":
+        vol = blob_volume(n=(44, 40, 12), spacing=(0.7, 0.7, 3.0), dtype=np.int16)
+        kw["step_mm"] = 0.4
+    return vol, kw
+
+
+@pytest.mark.parametrize("case", ["post-shaded", "whole-span differences", "shifted gathers", "gradient opacity",
+                                  "contour", "gap in the hull", "opaque everywhere"])
+def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
+    """Post-classified compositing with gradient effects on span-numbered samples (one index array for
+    selection, lookups, gradients and compositing) gives the image of block-numbered samples bit for
+    bit: shading, gradient opacity and contours, both ways of taking the differences, a table with a
+    clear gap inside its opaque hull (zero-opacity candidates are filtered) and one opaque everywhere
+    (no candidates to gather: the block-numbered path takes it)."""
+    vol, kw = _gradient_case(case)
+    share = None
+    if case == "whole-span differences":
+        share = 1e9
+    elif case == "shifted gathers":
+        share = 1e-9
     cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
     with_span, without, n = _span_renders(monkeypatch, kw, cam, vol, span_share=share)
     np.testing.assert_array_equal(with_span, without)
@@ -818,26 +827,10 @@ def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, cas
     """Samples of several planes selected, looked up and shaded at once, then composited plane by
     plane (``Composite.sample_planes``), give the plane-by-plane image up to float32 rounding (the
     transmittance multiplies the shaded colour instead of each shading term); unshaded, bit for bit."""
-    from voxel_voyage.core.render import make_classifier, modes, shearwarp
+    from voxel_voyage.core.render import modes, shearwarp
 
-    vol = blob_volume(n=(40, 36, 30), spacing=(0.8, 1.1, 1.6), dtype=np.int16)
-    shading = {"enabled": True, "ambient": 0.15, "diffuse": 0.7, "specular": 0.3, "specular_power": 12}
-    cls = ramp_classifier(-600, 400, 0.15, shading=shading)
-    kw = dict(mode="dvr", tf=cls, shading="post", engine="shearwarp", processes=1, step_mm=0.7)
-    if case == "gradient opacity":
-        kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=cls.alpha_per_mm, hu_min=cls.hu_min, hu_max=cls.hu_max,
-                                   shading=shading, gradient_factor=lambda g: np.clip(np.asarray(g) / 40.0, 0, 1))
-    elif case == "contour":
-        kw = dict(mode="contour", tf=cls, engine="shearwarp", processes=1, step_mm=0.7)
-    elif case == "gap in the hull":
-        a = cls.alpha_per_mm.copy()
-        v = np.linspace(cls.hu_min, cls.hu_max, a.size)
-        a[(v > -200) & (v < 100)] = 0.0
-        kw["tf"] = make_classifier(rgb=cls.rgb, alpha_per_mm=a, hu_min=cls.hu_min, hu_max=cls.hu_max, shading=shading)
-    elif case == "anisotropic":
-        vol = blob_volume(n=(44, 40, 12), spacing=(0.7, 0.7, 3.0), dtype=np.int16)
-        kw["step_mm"] = 0.4
-    elif case == "unshaded":
+    vol, kw = _gradient_case(case)
+    if case == "unshaded":
         kw["shading"] = None
     elif case == "windows of planes":
         # a few planes per window: each window resamples its own neighbour planes

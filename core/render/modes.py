@@ -191,15 +191,11 @@ def _pixel_rows(acc, sel):
     neither C-contiguous nor a 2D block of 16-byte pixels at a regular row stride."""
     if acc.flags.c_contiguous:
         return acc.reshape(-1, acc.shape[-1]), sel
-    if (acc.ndim != 3 or acc.dtype != np.float32 or acc.shape[-1] != 4 or acc.strides[2] != 4
-            or acc.strides[1] != 16 or acc.strides[0] % 16 or acc.shape[0] == 0 or acc.shape[1] == 0):
+    span = _pixel_span(acc)
+    if span is None:
         return None
-    h, w = acc.shape[:2]
-    step = acc.strides[0] // 16
-    if step < w:
-        return None
-    rows = as_strided(acc, shape=((h - 1) * step + w, 4), strides=(16, 4))
-    return rows, _block_index(sel, w, step)
+    rows, step = span
+    return rows, _block_index(sel, acc.shape[1], step)
 
 
 def _value_span(x):
@@ -247,6 +243,17 @@ def _values_at(x, sel):
         flat = as_strided(x, shape=((h - 1) * step + w,), strides=(x.itemsize,))
         return flat.take(_block_index(sel, w, step))
     return x.reshape(-1).take(sel)
+
+
+def _hull_mask(values, lo, hi):
+    """``lo <= values <= hi`` as a new bool array, one comparison per finite bound (NaN counts as
+    within where ``lo`` is -inf: it takes the table's first entry, which is opaque then)."""
+    if lo == -np.inf:
+        return np.logical_not(values > hi)
+    m = values >= lo
+    if hi != np.inf:
+        m &= values <= hi
+    return m
 
 
 def _composite_rows(acc, sel, rows, weigh=None) -> None:
@@ -842,18 +849,26 @@ class Composite(Mode):
         if lo == -np.inf and hi == np.inf:
             return None
         h, w = v.shape
-        if lo == -np.inf:
-            m = np.logical_not(flat > hi)  # NaN takes the first entry, which is opaque here
-        elif hi == np.inf:
-            m = flat >= lo
-        else:
-            m = flat >= lo
-            m &= flat <= hi
+        m = _hull_mask(flat, lo, hi)
         _clear_row_gaps(m, h, w, step)
         cand = np.flatnonzero(m)
         if cand.size > OPAQUE_GATHER_MAX_SHARE * (h * w):
             return None
         return cand, flat, ps[0]
+
+    def _candidate_rows(self, flat, cand, length):
+        """``(sel, rows)``: the candidates ``cand`` (indices into ``flat``) that may have opacity and
+        their premultiplied table rows (k, 4) at a sample length ``length``.  Zero-opacity entries
+        are dropped only where the table has some inside its opaque hull (:meth:`Classifier.hull_gapless`);
+        elsewhere the candidates on the hull's two edge entries stay and add premultiplied zeros."""
+        cls = self.cls
+        idx = self._post_index(flat.take(cand))
+        sel = cand
+        if not cls.hull_gapless():
+            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
+            sel = cand[ok]
+            idx = idx[ok]
+        return sel, _take_rows(cls.rgba_at(length), idx, "clip")
 
     def _sample_opaque_span(self, acc, v, length, ctx) -> bool:
         """:meth:`_sample_opaque_only` on span-numbered samples (:meth:`_span_candidates`) where the
@@ -868,17 +883,9 @@ class Composite(Mode):
         cand, flat, rows = hit
         if cand.size == 0:
             return True
-        cls = self.cls
-        idx = self._post_index(flat.take(cand))
-        if cls.hull_gapless():
-            sel = cand  # clear candidates (the hull's edges only) add premultiplied zeros
-        else:
-            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
-            sel = cand[ok]
-            if sel.size == 0:
-                return True
-            idx = idx[ok]
-        sub = _take_rows(cls.rgba_at(length), idx, "clip")
+        sel, sub = self._candidate_rows(flat, cand, length)
+        if sel.size == 0:
+            return True
         if self.shading == "post" and self._gfac is None and self.contour_exponent is None:
             _composite_into_rows(rows, sel, sub, lambda r, trans: self._shade_rows(r, sel, sctx, trans))
             return True
@@ -905,28 +912,14 @@ class Composite(Mode):
         if lo == -np.inf and hi == np.inf:
             return False
         flat = batch.values
-        if lo == -np.inf:
-            m = np.logical_not(flat > hi)  # NaN takes the first entry, which is opaque here
-        elif hi == np.inf:
-            m = flat >= lo
-        else:
-            m = flat >= lo
-            m &= flat <= hi
+        m = _hull_mask(flat, lo, hi)
         batch.clear(m)
         cand = np.flatnonzero(m)  # however many: the mask is paid for, and the lookups are per candidate
         if cand.size == 0:
             return True
-        cls = self.cls
-        idx = self._post_index(flat.take(cand))
-        if cls.hull_gapless():
-            sel = cand  # clear candidates (the hull's edges only) add premultiplied zeros
-        else:
-            ok = cls.alpha_at(length).take(idx, mode="clip") > 0
-            sel = cand[ok]
-            if sel.size == 0:
-                return True
-            idx = idx[ok]
-        sub = _take_rows(cls.rgba_at(length), idx, "clip")
+        sel, sub = self._candidate_rows(flat, cand, length)
+        if sel.size == 0:
+            return True
         if self.needs_gradient:
             self._shade_rows(sub, sel, batch.ctx)
         rows = state_rows["rgba"]
@@ -949,13 +942,7 @@ class Composite(Mode):
         lo, hi = bounds
         if lo == -np.inf and hi == np.inf:
             return None
-        if lo == -np.inf:
-            m = np.logical_not(v > hi)  # NaN takes the first entry, which is opaque here
-        elif hi == np.inf:
-            m = v >= lo
-        else:
-            m = v >= lo
-            m &= v <= hi
+        m = _hull_mask(v, lo, hi)
         if ctx.valid is not None:
             m &= np.asarray(ctx.valid, dtype=bool)
         if np.count_nonzero(m) > OPAQUE_GATHER_MAX_SHARE * m.size:
