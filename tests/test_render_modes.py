@@ -856,3 +856,42 @@ def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, cas
     np.testing.assert_allclose(batched.image, one_by_one.image, rtol=0, atol=2e-6)
     assert batched.stats["samples"] == one_by_one.stats["samples"]
     assert np.all(np.isfinite(batched.image)) and float(batched.image[..., 3].max()) > 0.1
+
+
+@pytest.mark.parametrize("case", ["composite", "shaded", "gradient opacity", "contour", "mip", "xray", "iso",
+                                  "pre-classified"])
+def test_compact_and_dense_regions_give_the_same_image(case):
+    """Every region composited from compact ray groups and every region composited densely (its
+    inactive tiles included) give the same image within float32 rounding, where early termination
+    stops many rays (the default choice between them takes dense regions down to a third of their
+    box active, so the default renders seldom take the compact path)."""
+    from voxel_voyage.core.render import shearwarp
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.geometry import clip_region
+
+    vol, kw = _gradient_case("gradient opacity" if case == "gradient opacity" else
+                             "contour" if case == "contour" else "post-shaded")
+    cls = kw["tf"]
+    opaque = ramp_classifier(-600, 0, 0.9, shading={"enabled": True})
+    if case == "composite":
+        mode = build_mode("dvr", classifier=opaque, tf=opaque, shading=None)
+    elif case == "shaded":
+        mode = build_mode("dvr", classifier=opaque, tf=opaque, shading="post")
+    elif case in ("gradient opacity", "contour"):
+        mode = build_mode(kw["mode"], classifier=cls, tf=cls, shading=kw.get("shading"))
+    elif case == "pre-classified":
+        mode = build_mode("dvr", classifier=opaque, tf=opaque, classification="pre", shading=None)
+    elif case == "iso":
+        mode = build_mode("iso", classifier=opaque, tf=opaque, iso_value=100.0)
+    else:
+        mode = build_mode(case, classifier=opaque, tf=opaque)
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    images = []
+    for fraction in (2.0, 0.0):
+        out, stats = shearwarp.shear_warp(vol, cam, mode, step_mm=0.6, region=clip_region(vol),
+                                          dense_fraction=fraction)
+        images.append(np.asarray(out["image"], np.float64))
+        assert stats["compact_slabs" if fraction > 1 else "dense_slabs"] > 0
+        assert stats["dense_slabs" if fraction > 1 else "compact_slabs"] == 0
+    assert np.all(np.isfinite(images[0]))
+    np.testing.assert_allclose(images[0], images[1], rtol=0, atol=2e-5)

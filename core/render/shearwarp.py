@@ -2596,6 +2596,16 @@ def _split_regions(active, gap: int = 1):
     return boxes
 
 
+#: what gathering a ray into a compact group and scattering it back costs per sample, in the units
+#: of ``Mode.cost``: a region is composited densely, its inactive tiles included, where its active
+#: tiles fill at least cost / (cost + this) of their bounding box (a third for compositing).  Since
+#: dense planes are numbered by span and batched, 20 instead of 5 measured 0.87-0.89x the time of a
+#: one-process chest CT composite with CT-Bone, 0.71x with CT-AAA, 0.96x shaded, 0.93x on the
+#: phantom, 0.99-1.02x for the AP view and CT-Muscle, 1.00x with two processes (depth runs rarely
+#: go compact)
+COMPACT_EXTRA_COST = 20.0
+
+
 def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level, rects_m, m0, m1, G, tile_pix,
                     cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done):
     """Resample and composite one slab over one box of active tiles."""
@@ -2610,7 +2620,7 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
     if dense_fraction is not None:
         use_dense = n_act >= dense_fraction * n_box
     else:
-        use_dense = n_act * (cost + 5.0) >= n_box * cost
+        use_dense = n_act * (cost + COMPACT_EXTRA_COST) >= n_box * cost
     use_dense = use_dense and not np.any(level[active] > 0)
     ra0 = max(min(r[0] for r in rects_m), int(ta[0]) * T)
     ra1 = min(max(r[1] for r in rects_m), int(ta[-1] + 1) * T)
