@@ -187,8 +187,9 @@ def test_shaded_composite_splits_the_depth_between_processes(colon, monkeypatch)
     vol, _ = colon
     cam = view_camera(vol, view=None, azimuth_deg=25, elevation_deg=15, size=64)
     cls = ramp_classifier(-300, 200, 0.5, shading={"enabled": True})
-    # this table stops many rays early: unshaded renders would take row bands by themselves
-    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", shearwarp.DEPTH_RUNS_MAX_OCCLUDED)
+    # this table stops many rays early: the renders would take row bands by themselves
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED", 1.0)
+    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", 1.0)
     for shading, et in (("post", None), ("post", 0.99), (None, None), (None, 0.99)):
         kw = dict(mode="dvr", tf=cls, step_mm=0.5, shading=shading)
         one = render(vol, camera=cam, processes=1, early_termination=et, **kw)
@@ -242,7 +243,7 @@ def test_depth_runs_of_every_composite_variant_merge_to_the_one_process_image(co
 @needs_fork
 def test_depth_runs_are_taken_only_where_they_pay(colon, monkeypatch):
     """Row bands stay with beta-acceleration and where an opacity lower bound says that many bricks
-    lie behind what stops the rays (the runs behind could not know it): above 0.3 of them shaded,
+    lie behind what stops the rays (the runs behind could not know it): above 0.1 of them shaded,
     above 0.05 unshaded (row bands repeat less work there)."""
     from voxel_voyage.core.render import shearwarp
     from voxel_voyage.core.render.api import build_mode
@@ -268,7 +269,7 @@ def test_depth_runs_are_taken_only_where_they_pay(colon, monkeypatch):
     for axis in range(3):
         for sigma in (1.0, -1.0):
             assert mode_dense.occluded_share(grid, axis, sigma, 8.0) > 0.5
-            assert mode_clear.occluded_share(grid, axis, sigma, 8.0) < 0.3
+            assert mode_clear.occluded_share(grid, axis, sigma, 8.0) < 0.05
     assert build_mode("dvr", classifier=dense, early_termination=None).occluded_share(grid, 0, 1.0, 8.0) == 0.0
 
 

@@ -1976,8 +1976,10 @@ def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> l
 #: depth runs instead of row bands while at most this share of the bricks that matter lies behind
 #: an opacity lower bound that stops the rays (the runs behind cannot know where the rays in front
 #: stop: with CT-Colon-Wall, 0.7-0.9 of them, they measured 1.13-1.25x the time of row bands;
-#: with CT-Bone, 0.00-0.12, 0.87-0.97x shaded)
-DEPTH_RUNS_MAX_OCCLUDED = 0.3
+#: with CT-Bone, 0.00-0.12, 0.87-0.97x shaded).  Since a shaded plane costs less (span numbering,
+#: batches of planes): CT-Bone 0.93x on the chest CT (share 0.00), 1.05x on the phantom (0.04), but
+#: CT-Coronary-Arteries on the phantom (0.24) 1.12x and CT-Muscle on the chest CT (0.19) 1.51-1.67x
+DEPTH_RUNS_MAX_OCCLUDED = 0.1
 #: ... and without gradients, where row bands repeat less (no halo samples): with kept workers, depth
 #: runs measured 0.78-1.00x the time of row bands for CT-Bone on the chest CT (share 0.00), 0.95-1.04x on
 #: the phantom (0.04), 0.90x for CT-Lung (0.00), 1.02x for CT-AAA (0.00), but 1.16x for CT-Muscle (0.19)
@@ -1989,7 +1991,8 @@ def _depth_runs_pay(plan, mode, bricks) -> bool:
 
     Row bands repeat the per-plane work and resample a halo tile of rows on each inner side, which
     costs most where gradients are taken (shading, gradient modulation, contours): there depth runs
-    measured 0.87-0.97x the time of row bands with CT-Bone.  Unshaded, the halos carry no samples,
+    measured 0.87-0.97x the time of row bands with CT-Bone (0.93x once shaded planes were batched).
+    Unshaded, the halos carry no samples,
     but each band still pays the per-plane set-up (about 60 ms of a one-process chest CT render):
     with kept workers depth runs measured 0.78-1.04x for CT-Bone.  And depth runs lose where the
     rays stop early (see :data:`DEPTH_RUNS_MAX_OCCLUDED` and :data:`DEPTH_RUNS_MAX_OCCLUDED_UNSHADED`).
