@@ -170,3 +170,13 @@ def test_chest_ct_trachea_to_a_main_bronchus(shared_data):
     assert cl.radius_mm.min() > 0.5
     ijk = np.rint(seg.patient_to_index(cl.points_mm)).astype(int)
     assert seg.mask[tuple(ijk.T)].all()
+
+
+def test_resample_keeps_the_last_point_behind_a_segment_below_rounding():
+    """A last segment shorter than the rounding of the arc length (found by hypothesis) still ends
+    the resampled polyline on the last point."""
+    p = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.3176609185992804e-216], [0.0, 0.0, 0.0]])
+    q = resample_polyline(p, step_mm=1.0)
+    np.testing.assert_array_equal(q[0], p[0])
+    np.testing.assert_array_equal(q[-1], p[-1])
+    assert np.all(np.linalg.norm(np.diff(q, axis=0), axis=1) <= 1.0 + 1e-9)

@@ -57,8 +57,11 @@ def resample_polyline(points, *, step_mm: float) -> np.ndarray:
     n = max(int(np.ceil(s[-1] / step)), 1)
     t = np.linspace(0.0, s[-1], n + 1)
     keep = np.concatenate([[True], np.diff(s) > 0])
-    s, p = s[keep], p[keep]
-    return np.stack([np.interp(t, s, p[:, a]) for a in range(3)], axis=1)
+    out = np.stack([np.interp(t, s[keep], p[keep, a]) for a in range(3)], axis=1)
+    # a last segment shorter than the arc length's rounding is dropped with the repeated lengths:
+    # the last sample is the last point all the same (it moves by less than that rounding)
+    out[-1] = p[-1]
+    return out
 
 
 def polyline_distance(points, polyline) -> np.ndarray:
