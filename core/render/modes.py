@@ -771,13 +771,6 @@ class Composite(Mode):
             return
         else:
             if np.isscalar(length):
-                hit = self._span_candidates(st["rgba"], v) if ctx.valid is None else None
-                if hit is not None:
-                    cand, flat, rows = hit
-                    if cand.size:
-                        _composite_into_rows(rows, cand, _take_rows(self.cls.rgba_at(length),
-                                                                    self._post_index(flat.take(cand)), "clip"))
-                    return
                 cand = self._opaque_candidates(v, ctx)
                 if cand is not None:
                     # only the samples that may have opacity: the others add premultiplied zeros

@@ -2960,9 +2960,10 @@ class _PlaneBatch:
 
 
 def _gradient_batch(plan, G, Y, m_base: int, items, rect, km: int):
-    """A :class:`_PlaneBatch` of the planes of ``items`` ((m, a0, a1, b0, b1), consecutive m) in the
-    slab-order array ``Y`` (plane m at ``Y[m - m_base]``, its -+km neighbours inside), with a
-    gradient context; None where a block reaches the planes' edge (its neighbours would wrap)."""
+    """A :class:`_PlaneBatch` of the planes from the first to the last of ``items`` ((m, a0, a1, b0,
+    b1), m ascending; a plane between them without an item has no block) in the slab-order array
+    ``Y`` (plane m at ``Y[m - m_base]``, its -+km neighbours inside), with a gradient context; None
+    where a block reaches the planes' edge (its neighbours would wrap)."""
     ra0, ra1, rb0, rb1 = rect
     nb, na = Y.shape[1:]
     ps = nb * na
