@@ -773,6 +773,33 @@ def test_span_numbered_samples_give_the_block_numbered_image(monkeypatch, case):
         assert n > 0
 
 
+# ----------------------------------------------------------------------------- state transposes
+def test_a_state_block_moves_transposed_as_16_byte_pixels_with_the_same_bytes():
+    """``_put_swapped`` / ``_swapped`` against ``np.swapaxes``: RGBA float32 blocks of a larger state
+    (pixels moved as 16-byte items, NaN payloads and signed zeros kept bit for bit), and arrays whose
+    items are no 16-byte pixels (a scalar plane, 3 channels, a strided channel axis) by the plain copy."""
+    from voxel_voyage.core.render.shearwarp import _pixels16, _put_swapped, _swapped
+
+    rng = np.random.default_rng(3)
+    st = rng.normal(size=(13, 17, 4)).astype(np.float32)
+    st.reshape(-1)[::7] = np.float32(-0.0)
+    bits = st.view(np.uint32)
+    bits.reshape(-1)[5::11] = 0x7FC00123  # a NaN with a payload
+    block = st[2:11, 3:15]
+    out = _swapped(block)
+    assert out.flags.c_contiguous and out.shape == (12, 9, 4)
+    np.testing.assert_array_equal(out.view(np.uint32), np.swapaxes(block, 0, 1).view(np.uint32))
+    dst = np.zeros((20, 20, 4), np.float32)
+    _put_swapped(dst[1:13, 4:13], block)
+    want = np.zeros_like(dst)
+    want[1:13, 4:13] = np.swapaxes(block, 0, 1)
+    np.testing.assert_array_equal(dst.view(np.uint32), want.view(np.uint32))
+    for other in (st[..., 0], st[..., :3], st[:, :, ::2], rng.normal(size=(6, 5, 2)).astype(np.float64)):
+        assert _pixels16(other) is None or other.shape[2] * other.itemsize == 16
+        np.testing.assert_array_equal(_swapped(other), np.swapaxes(other, 0, 1))
+    assert _pixels16(st[..., 0]) is None and _pixels16(st[..., :3]) is None and _pixels16(st[:, :, ::2]) is None
+
+
 # ----------------------------------------------------------------------------- batches of planes
 def test_a_batch_clears_exactly_the_positions_outside_its_planes_blocks():
     """``_PlaneBatch.clear`` against a brute-force mask of every plane's block (an empty plane in

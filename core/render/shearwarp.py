@@ -1668,7 +1668,7 @@ class _Warp:
             if not np.all(ok):
                 out[~ok] = fill
             if kind == "a_by_col":  # a varies along image columns, b along rows: out[y, x] = res[x, y]
-                out = np.swapaxes(out, 0, 1)
+                return _swapped(out)
             return np.ascontiguousarray(out)
         fill = np.float32(fill)
         src = np.asarray(img, dtype=np.float32).reshape(na * nb, -1)
@@ -2825,6 +2825,35 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
         prev_rect = vr
 
 
+_PIXEL16 = np.dtype((np.void, 16))
+
+
+def _pixels16(x):
+    """``x`` (h, w, k) with k items making one contiguous 16-byte pixel (RGBA float32) as an (h, w)
+    array of 16-byte items (a view), or None where its pixels are not such."""
+    if x.ndim != 3 or x.shape[2] * x.itemsize != 16 or x.strides[2] != x.itemsize:
+        return None
+    return x.view(_PIXEL16)[..., 0]
+
+
+def _put_swapped(dst, src) -> None:
+    """``dst[...] = np.swapaxes(src, 0, 1)``.  Pixels of 16 bytes are moved as single items: numpy
+    copies an (h, w, 4) float32 transpose through an inner loop of 4 (chest CT state block of 650^2
+    pixels: 2.4 ms), a transpose of 16-byte items in one strided loop (0.6 ms); the same bytes."""
+    d16, s16 = _pixels16(dst), _pixels16(src)
+    if d16 is None or s16 is None:
+        dst[...] = np.swapaxes(src, 0, 1)
+    else:
+        d16[...] = s16.T
+
+
+def _swapped(src):
+    """``np.ascontiguousarray(np.swapaxes(src, 0, 1))`` by :func:`_put_swapped`."""
+    out = np.empty((src.shape[1], src.shape[0]) + src.shape[2:], src.dtype)
+    _put_swapped(out, src)
+    return out
+
+
 def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect):
     """:func:`_dense_slab` for gradient modes on transposed planes, in a transposed copy of the state.
 
@@ -2842,11 +2871,11 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         acc_t = {}
         for k, arr in st.items():
             full = np.zeros((rb1 - rb0, ra1 - ra0) + arr.shape[2:], arr.dtype)
-            full[cb0 - rb0:cb1 - rb0, ca0 - ra0:ca1 - ra0] = np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)
+            _put_swapped(full[cb0 - rb0:cb1 - rb0, ca0 - ra0:ca1 - ra0], arr[ca0:ca1, cb0:cb1])
             acc_t[k] = full
     else:
         oa, ob = ca0, cb0
-        acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
+        acc_t = {k: _swapped(arr[ca0:ca1, cb0:cb1]) for k, arr in st.items()}
     length = np.float32(plan.delta)
     todo = []
     for m in range(m0, m1):
@@ -2901,7 +2930,7 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
                 i = j
             w0 = w1
     for k, arr in st.items():
-        arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k][cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa], 0, 1)
+        _put_swapped(arr[ca0:ca1, cb0:cb1], acc_t[k][cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa])
 
 
 #: planes whose samples :meth:`.Composite.sample_planes` selects, looks up and shades at once
@@ -3040,7 +3069,7 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
     the state is copied back once.
     """
     ca0, ca1, cb0, cb1 = crect
-    acc_t = {k: np.ascontiguousarray(np.swapaxes(arr[ca0:ca1, cb0:cb1], 0, 1)) for k, arr in st.items()}
+    acc_t = {k: _swapped(arr[ca0:ca1, cb0:cb1]) for k, arr in st.items()}
     ctx = SampleContext()
     length = np.float32(plan.delta)
     todo = []
@@ -3080,7 +3109,7 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
             mode.sample(s_loc, R, length, ctx)
             stats["samples"] += (a1 - a0) * (b1 - b0)
     for k, arr in st.items():
-        arr[ca0:ca1, cb0:cb1] = np.swapaxes(acc_t[k], 0, 1)
+        _put_swapped(arr[ca0:ca1, cb0:cb1], acc_t[k])
 
 
 class _TransposedPlanes:
