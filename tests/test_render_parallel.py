@@ -75,8 +75,14 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
     imp = Importance(sphere_mm=(tuple(truth.polyp_centers_mm[0]), 25.0), context_factor=4)
     one = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=1)
     two = render(vol, camera=cam, mode="dvr", tf="CT-Bone", step_mm=1.0, importance=imp, processes=2)
-    np.testing.assert_allclose(two.image, one.image, rtol=1e-6, atol=2e-6)  # float32 rounding
-    np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
+    if two.stats.get("depth_runs", 0) > 1:
+        # a run behind may take samples of a ray the runs in front stop (_run_depth_chunks): within
+        # the early-termination bound, and such rays may count as having sampled the focus
+        np.testing.assert_allclose(two.image, one.image, rtol=1e-6, atol=1.0 - 0.99)
+        assert np.all(two.extras["focus_mask"] >= one.extras["focus_mask"])
+    else:
+        np.testing.assert_allclose(two.image, one.image, rtol=1e-6, atol=2e-6)  # float32 rounding
+        np.testing.assert_array_equal(two.extras["focus_mask"], one.extras["focus_mask"])
 
 
 @needs_fork
@@ -410,6 +416,26 @@ def test_stealing_ranges_hand_out_consecutive_runs_each_task_once():
     with pytest.raises(ValueError, match="below the 2 initial ranges"):
         parallel.StealingRanges([(0, 1), (1, 2)], max_ranges=1)
     _assert_no_children_left()
+
+
+def test_a_thief_takes_the_larger_back_part_and_a_last_task_whole():
+    """Its victim is busy with a task it took already: of 3 tasks left the thief takes 2, of 4 the
+    back 2, and a single task left is taken whole (a worker then never waits on a task no one has
+    started); None only where no range has a task left."""
+    with parallel.StealingRanges([(0, 4)], max_ranges=8) as ranges:
+        assert ranges.take(0) == 0  # 1, 2, 3 left
+        r = ranges.steal()
+        assert (ranges.start(r), ranges.take(r)) == (2, 2)
+        assert ranges.take(0) == 1 and ranges.take(0) is None
+        last = ranges.steal()  # 3 is left, not started
+        assert (ranges.start(last), ranges.take(last), ranges.take(last), ranges.take(r)) == (3, 3, None, None)
+        assert ranges.steal() is None
+        assert sorted(ranges.start(q) for q in range(ranges.n_ranges)) == [0, 2, 3]
+    with parallel.StealingRanges([(0, 5)], max_ranges=8) as ranges:
+        assert ranges.take(0) == 0  # 1, 2, 3, 4 left
+        r = ranges.steal()
+        assert (ranges.start(r), ranges.take(r), ranges.take(r), ranges.take(r)) == (3, 3, 4, None)
+        assert (ranges.take(0), ranges.take(0), ranges.take(0)) == (1, 2, None)
 
 
 def test_a_work_queue_ends_instead_of_blocking_and_refuses_what_does_not_fit():

@@ -305,7 +305,9 @@ class StealingRanges(_ClosedOnExit):
             self._unlock()
 
     def steal(self):
-        """A new range made of the back half of the largest open range (at least 2 tasks left), or None."""
+        """A new range made of the back half of the largest open range, or None where no range has a
+        task left.  The thief gets the larger half (its victim is still busy with a task it took);
+        a last task left is taken whole."""
         self._lock()
         try:
             n = int(self._count[0])
@@ -313,9 +315,9 @@ class StealingRanges(_ClosedOnExit):
                 return None
             left = self._tab[:n, 1] - self._tab[:n, 0]
             v = int(np.argmax(left))
-            if left[v] < 2:
+            if left[v] < 1:
                 return None
-            mid = int(self._tab[v, 0] + (left[v] + 1) // 2)
+            mid = int(self._tab[v, 0] + left[v] // 2)
             self._tab[n] = (mid, self._tab[v, 1], mid)
             self._tab[v, 1] = mid
             self._count[0] = n + 1
