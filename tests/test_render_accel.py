@@ -162,6 +162,50 @@ def test_termination_and_skipping_change_no_pixel_by_more_than_1_of_255(colon, e
         assert brute.stats["samples"] >= 3 * fast.stats["samples"]
 
 
+@pytest.mark.parametrize("case", ["CT-Colon-Wall shaded", "CT-Bone", "iso", "pre-integrated", "beta",
+                                  "two-level"])
+def test_live_rays_kept_between_slabs_give_the_image_of_finding_them_every_slab(colon, monkeypatch, case):
+    """Which rays still go on (``alive``) is kept from slab to slab and found again only over the boxes
+    a slab composited (and everywhere after two-level rendering's interrupts): the same image and
+    counters, bit for bit, as finding it over the whole image for every slab, in every mode that
+    stops rays early."""
+    from voxel_voyage.core.render import shearwarp
+
+    vol, _ = colon
+    cam = view_camera(vol, view="ap" if case != "CT-Bone" else "lateral", size=48)
+    kw = dict(mode="dvr", tf="CT-Colon-Wall", shading="post", step_mm=1.0)
+    if case == "two-level":
+        # an opaque MIP object in front, then empty bricks (skipped: the MIP segment closes there, and its
+        # rays stop), then a composited object behind
+        n = 40
+        vox = np.full((n, n, n), -1000.0, np.float32)
+        labels = np.zeros((n, n, n), np.uint8)
+        vox[:, 4:8, :], labels[:, 4:8, :] = 1000.0, 2
+        vox[:, 28:34, :], labels[:, 28:34, :] = 200.0, 1
+        vol = Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT")
+        cam = view_camera(vol, view="ap", size=32)
+        objects = {1: LabelObject(mode="dvr", tf=ramp_classifier(0, 400, 0.5)),
+                   2: LabelObject(mode="mip", tf=ramp_classifier(0, 800, 1.0))}
+        kw = dict(mode="twolevel", labels=labels, objects=objects, step_mm=1.0)
+    elif case == "CT-Bone":
+        kw = dict(mode="dvr", tf="CT-Bone", shading=None, step_mm=1.0, early_termination=0.3)
+    elif case == "iso":
+        kw = dict(mode="iso", iso_value=-500.0, step_mm=1.0)
+    elif case == "pre-integrated":
+        kw["preintegrated"] = True
+        kw["step_mm"] = 2.0
+    elif case == "beta":
+        kw["beta"] = 4
+    kw.update(engine="shearwarp", processes=1)
+    kept = render(vol, camera=cam, **kw)
+    monkeypatch.setattr(shearwarp, "KEEP_ALIVE_BETWEEN_SLABS", False)
+    every = render(vol, camera=cam, **kw)
+    np.testing.assert_array_equal(kept.image, every.image)
+    for key in ("samples", "samples_skipped", "samples_terminated", "rays_terminated_early"):
+        assert kept.stats[key] == every.stats[key], key
+    assert kept.stats["rays_terminated_early"] > 0
+
+
 @pytest.mark.parametrize("engine", ENGINES)
 def test_default_termination_bound(colon, engine):
     vol, _ = colon

@@ -2360,6 +2360,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     for st, slab_ids, fronts in chunks:
         st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
         counted_dead = np.zeros((NTa, NTb), bool)
+        # (alive, live rays per tile) of st, kept from slab to slab and found again only over the tile
+        # boxes a slab composited (the state changes nowhere else); where runs in front are read,
+        # every slab finds them again
+        kept_alive = None
         for si in slab_ids:
             if not 0 <= si < n_slabs:
                 raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
@@ -2374,10 +2378,15 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             cnt_tile = cnt_slabs[si]
             # the runs in front are read again for every slab: they may still be being filled
             front_trans = mode.front_transmittance(fronts) if fronts else None
-            alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
-            if alive is not None:
+            if front_trans is None and kept_alive is not None:
+                alive, n_alive = kept_alive
+            else:
+                alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
                 # live rays per tile, one pass: any (the tile goes on) and all (no per-ray look needed)
-                n_alive = _tile_count(alive, T)
+                n_alive = None if alive is None else _tile_count(alive, T)
+                if front_trans is None and alive is not None and KEEP_ALIVE_BETWEEN_SLABS:
+                    kept_alive = (alive, n_alive)
+            if alive is not None:
                 t_alive = n_alive > 0
             else:
                 t_alive = np.ones((NTa, NTb), bool)
@@ -2422,6 +2431,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 active &= needs
                 if hasattr(mode, "interrupt") and np.any(empty):
                     mode.interrupt(st_flat, tile_pix[np.flatnonzero(empty.reshape(-1))].reshape(-1))
+                    kept_alive = None  # the interrupted rays' states changed outside the boxes
             else:
                 empty = np.zeros_like(active)
             if not np.any(active):
@@ -2446,11 +2456,18 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             if not rects_m:
                 continue
             done = np.zeros((NTa, NTb), bool)
-            for (ta0, ta1, tb0, tb1) in _cover_boxes(active, REGION_OVERHEAD_TILES):
+            boxes = _cover_boxes(active, REGION_OVERHEAD_TILES)
+            for (ta0, ta1, tb0, tb1) in boxes:
                 act_r = np.zeros_like(active)
                 act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
                 _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
                                 tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done)
+            if kept_alive is not None:
+                for (ta0, ta1, tb0, tb1) in boxes:
+                    pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
+                    box_alive = mode.alive({k: v[pix] for k, v in st.items()})
+                    alive[pix] = box_alive
+                    n_alive[ta0:ta1, tb0:tb1] = _tile_count(box_alive, T)
             stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
             stats["samples_terminated"] += int(cnt_tile[dead & ~done].sum())
             if progress:
@@ -2461,6 +2478,10 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"] - stats["samples_skipped"]
                                      - stats["samples_terminated"])
 
+
+#: which rays are still alive is kept from slab to slab and found again over the boxes a slab
+#: composited only (False: over the whole image for every slab, as a check: the same images)
+KEEP_ALIVE_BETWEEN_SLABS = True
 
 #: brick layers per slab: modes that never terminate (and rarely skip) take thicker slabs
 SLAB_LAYERS = {"terminating": 2, "other": 4}
