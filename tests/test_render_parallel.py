@@ -196,7 +196,10 @@ def test_shaded_composite_splits_the_depth_between_processes(colon, monkeypatch)
     # this table stops many rays early: the renders would take row bands by themselves
     monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED", 1.0)
     monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", 1.0)
-    for shading, et in (("post", None), ("post", 0.99), (None, None), (None, 0.99)):
+    # runs behind read the runs in front every slab, or every few slabs (stale between: safe)
+    for (shading, et), every in zip((("post", None), ("post", 0.99), (None, None), (None, 0.99), ("post", 0.99),
+                                     (None, 0.99)), (4, 4, 4, 4, 1, 1)):
+        monkeypatch.setattr(shearwarp, "FRONT_READ_EVERY_SLABS", every)
         kw = dict(mode="dvr", tf=cls, step_mm=0.5, shading=shading)
         one = render(vol, camera=cam, processes=1, early_termination=et, **kw)
         two = render(vol, camera=cam, processes=2, early_termination=et, **kw)

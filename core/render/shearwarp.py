@@ -2361,9 +2361,12 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
         counted_dead = np.zeros((NTa, NTb), bool)
         # (alive, live rays per tile) of st, kept from slab to slab and found again only over the tile
-        # boxes a slab composited (the state changes nowhere else); where runs in front are read,
-        # every slab finds them again
+        # boxes a slab composited (the state changes nowhere else); behind runs in front, by the
+        # transmittance of those read every FRONT_READ_EVERY_SLABS slabs (they are being filled meanwhile:
+        # a stale read only lets rays go on that they have stopped)
         kept_alive = None
+        front_trans = None
+        slabs_since_front = 0
         for si in slab_ids:
             if not 0 <= si < n_slabs:
                 raise ValueError(f"slab {si} of a plan with {n_slabs} slabs")
@@ -2376,15 +2379,18 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 stats["slabs_skipped"] += 1
                 continue
             cnt_tile = cnt_slabs[si]
-            # the runs in front are read again for every slab: they may still be being filled
-            front_trans = mode.front_transmittance(fronts) if fronts else None
-            if front_trans is None and kept_alive is not None:
+            if fronts and (front_trans is None or slabs_since_front >= FRONT_READ_EVERY_SLABS):
+                front_trans = mode.front_transmittance(fronts)
+                slabs_since_front = 0
+                kept_alive = None
+            slabs_since_front += 1
+            if kept_alive is not None:
                 alive, n_alive = kept_alive
             else:
                 alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
                 # live rays per tile, one pass: any (the tile goes on) and all (no per-ray look needed)
                 n_alive = None if alive is None else _tile_count(alive, T)
-                if front_trans is None and alive is not None and KEEP_ALIVE_BETWEEN_SLABS:
+                if alive is not None and KEEP_ALIVE_BETWEEN_SLABS:
                     kept_alive = (alive, n_alive)
             if alive is not None:
                 t_alive = n_alive > 0
@@ -2465,7 +2471,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             if kept_alive is not None:
                 for (ta0, ta1, tb0, tb1) in boxes:
                     pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
-                    box_alive = mode.alive({k: v[pix] for k, v in st.items()})
+                    box_st = {k: v[pix] for k, v in st.items()}
+                    box_alive = mode.alive(box_st) if front_trans is None else mode.alive_behind(box_st, front_trans[pix])
                     alive[pix] = box_alive
                     n_alive[ta0:ta1, tb0:tb1] = _tile_count(box_alive, T)
             stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
@@ -2482,6 +2489,9 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
 #: which rays are still alive is kept from slab to slab and found again over the boxes a slab
 #: composited only (False: over the whole image for every slab, as a check: the same images)
 KEEP_ALIVE_BETWEEN_SLABS = True
+#: a depth run behind others reads their states (where they stop rays) before every this many of its
+#: slabs (1: every slab)
+FRONT_READ_EVERY_SLABS = 4
 
 #: brick layers per slab: modes that never terminate (and rarely skip) take thicker slabs
 SLAB_LAYERS = {"terminating": 2, "other": 4}
