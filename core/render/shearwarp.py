@@ -1590,23 +1590,17 @@ class _Warp:
     def __init__(self, na, nb, a, b):
         self.na, self.nb = na, nb
         self.shape = a.shape
-        self.sep = None
-        # image axes along the intermediate axes: two 1D interpolations
-        if a.ndim == 2 and a.shape[0] > 1 and a.shape[1] > 1:
-            if np.all(a == a[:1]) and np.all(b == b[:, :1]):
-                self.sep = ("a_by_col", self._axis(a[0], na), self._axis(b[:, 0], nb))
-            elif np.all(a == a[:, :1]) and np.all(b == b[:1]):
-                self.sep = ("a_by_row", self._axis(a[:, 0], na), self._axis(b[0], nb))
-        if self.sep is not None:
-            return
-        # Elsewhere one sparse product: each final pixel a row holding the bilinear weights of its
+        # One sparse product: each final pixel a row holding the bilinear weights of its
         # (up to) four intermediate pixels.  Beyond the image's edge, within one pixel, a neighbour
         # reads the fill value: its weight goes to ``pad_weight`` (times the fill, added after the
         # product), and pixels outside are the fill.  Against the four 16-byte gathers and lerps
         # of every final pixel it replaces, for the chest CT's 512^2 oblique RGBA: 1.9 instead of
         # 7.7 ms warm, 4-6 instead of 15-24 ms inside a render (after the workers, on the wall
         # time); 1.1 instead of 1.9 ms for a scalar image; and less memory for the view cache
-        # (int32 columns and float32 weights of the neighbours that exist only).
+        # (int32 columns and float32 weights of the neighbours that exist only).  Axis-aligned views
+        # take it too: their two 1D lerps (gathers of columns, then of rows, each weighted through a
+        # broadcast over the 4 channels) took 10.5 ms against 2.1 ms for a 528^2 RGBA image (a
+        # scalar image 1.3 against 1.4 ms); the images differ by float32 rounding (2e-7).
         # (NaN compares false, so non-finite positions fall outside as well)
         inside = ((a >= -1) & (a <= na) & (b >= -1) & (b <= nb)).reshape(-1)
         a = np.where(inside, a.reshape(-1), 0.0)
@@ -1635,41 +1629,9 @@ class _Warp:
         self.pad_weight = pad_weight.astype(np.float32)
         self.inside = inside
 
-    @staticmethod
-    def _axis(x, n):
-        """(i0, i1, f, inside) in padded coordinates for 1D positions x on a grid of n points."""
-        inside = (x >= -1) & (x <= n) & np.isfinite(x)
-        x = np.where(inside, x, -2.0)
-        x0 = np.floor(x)
-        f = (x - x0).astype(np.float32)
-        i = x0.astype(np.int64) + 1
-        return np.clip(i, 0, n + 1), np.clip(i + 1, 0, n + 1), f, inside
-
     def __call__(self, img, fill):
         na, nb = self.na, self.nb
         tail = img.shape[2:]
-        if self.sep is not None:
-            kind, (a0, a1, fa, ina), (b0, b1, fb, inb) = self.sep
-            pad = np.empty((na + 2, nb + 2) + tail, np.float32)
-            pad[...] = fill
-            pad[1:-1, 1:-1] = img
-            ex = (None,) * len(tail)
-            t = pad.take(b0, axis=1)
-            d = pad.take(b1, axis=1)
-            d -= t
-            d *= fb[(None, slice(None)) + ex]
-            t += d  # (na + 2, len(b)) + tail
-            out = t.take(a0, axis=0)
-            d = t.take(a1, axis=0)
-            d -= out
-            d *= fa[(slice(None), None) + ex]
-            out += d  # (len(a), len(b)) + tail
-            ok = ina[:, None] & inb[None, :]
-            if not np.all(ok):
-                out[~ok] = fill
-            if kind == "a_by_col":  # a varies along image columns, b along rows: out[y, x] = res[x, y]
-                return _swapped(out)
-            return np.ascontiguousarray(out)
         fill = np.float32(fill)
         src = np.asarray(img, dtype=np.float32).reshape(na * nb, -1)
         out = _csr_times(self.indptr, self.indices, self.weights, na * nb, src)
