@@ -2434,7 +2434,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 for (ta0, ta1, tb0, tb1) in boxes:
                     pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
                     box_st = {k: v[pix] for k, v in st.items()}
-                    box_alive = mode.alive(box_st) if front_trans is None else mode.alive_behind(box_st, front_trans[pix])
+                    box_alive = (mode.alive(box_st) if front_trans is None
+                                 else mode.alive_behind(box_st, front_trans[pix]))
                     alive[pix] = box_alive
                     n_alive[ta0:ta1, tb0:tb1] = _tile_count(box_alive, T)
             stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
