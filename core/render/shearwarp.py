@@ -1992,13 +1992,13 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     """Depth-ordered modes (composite DVR): forked workers composite runs of consecutive slabs.
 
     The slabs are cut front to back into one run per worker, of about equal estimated work; a
-    worker whose run is done takes the back half of the largest run left
+    worker whose run is done takes the back part (the larger half) of the largest run left
     (:class:`.parallel.StealingRanges`), so misjudged work and unequal cores even out.  Each run
     composites into its own shared partial state, and the states are merged front to back at the
     end (``mode.merge_behind``: the *over* operator of premultiplied RGBA, which is associative).
     A run's rays stop by the opacity of the runs in front as well, read from their shared states
-    before each slab (they only gain opacity, so a stale read costs samples, never stops a ray
-    too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
+    before every :data:`FRONT_READ_EVERY_SLABS` slabs (they only gain opacity, so a stale read costs
+    samples, never stops a ray too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
     Compared with one process a ray may take samples behind the point where one process stops it,
     so the images differ by less than the early-termination bound ``1 - termination`` (and the
     importance focus mask, which marks the rays that sampled the focus, may hold such rays too).
