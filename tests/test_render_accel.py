@@ -206,6 +206,73 @@ def test_live_rays_kept_between_slabs_give_the_image_of_finding_them_every_slab(
     assert kept.stats["rays_terminated_early"] > 0
 
 
+def test_mixed_tiles_are_kept_where_a_live_ray_meets_a_brick_that_matters(colon, monkeypatch):
+    """``_mixed_tiles_needed`` (tiles with some terminated rays) in real renders against a ray-by-ray
+    reference: a tile is kept where one of its live rays that samples the slab has, inside its own
+    brick rectangle (u range from its row, v range from its column, at the slab's first and last
+    planes), a brick whose score passes 0.5."""
+    from voxel_voyage.core.render import shearwarp
+
+    vol, _ = colon
+    real = shearwarp._mixed_tiles_needed
+    checked = []
+
+    def reference(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes):
+        def brick_of(x, lo, hi, n):
+            return shearwarp._brick_index(np.array([x]), lo, hi, B, n)[0]
+
+        m0, m1 = planes
+        lo, hi = plan.lo_uvp, plan.hi_uvp
+        maps = [plan.plane_map(Pa), plan.plane_map(Pb)]
+        out = np.zeros(mixed.shape, bool)
+        for t in np.flatnonzero(mixed.reshape(-1)):
+            for p in tile_pix[t]:
+                a, b = divmod(int(p), plan.NB)
+                if not alive.reshape(-1)[p]:
+                    continue
+                if min(int(plan.me.reshape(-1)[p]), m1) <= max(int(plan.mf.reshape(-1)[p]), m0):
+                    continue
+                us = [mp[0] + mp[1] * a for mp in maps]
+                vs = [mp[2] + mp[3] * b for mp in maps]
+                u0, u1 = (int(brick_of(x, lo[0], hi[0], nbu)) for x in (min(us), max(us)))
+                v0, v1 = (int(brick_of(x, lo[1], hi[1], nbv)) for x in (min(vs), max(vs)))
+                if S2[u0:u1 + 1, v0:v1 + 1].max() > 0.5:
+                    out.reshape(-1)[t] = True
+                    break
+        return out
+
+    def spy(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes=None):
+        got = real(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes=planes)
+        np.testing.assert_array_equal(got, reference(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes))
+        checked.append((int(np.count_nonzero(mixed)), int(np.count_nonzero(got))))
+        if oblique and len(calls) < 4:
+            calls.append((plan, S2.shape, alive.shape, tile_pix, Pa, Pb, B, nbu, nbv, planes))
+        return got
+
+    calls = []
+    oblique = False
+    monkeypatch.setattr(shearwarp, "_mixed_tiles_needed", spy)
+    for view, kw in (("ap", dict(tf="CT-Colon-Wall")), ("lateral", dict(tf="CT-Bone", early_termination=0.3)),
+                     (None, dict(tf="CT-Colon-Wall", shading="post"))):
+        oblique = view is None  # its slabs' rays cross several bricks along u and v
+        cam = view_camera(vol, view=view, size=48) if view else view_camera(vol, view=None, azimuth_deg=35,
+                                                                          elevation_deg=20, size=48)
+        render(vol, camera=cam, mode="dvr", step_mm=1.0, engine="shearwarp", processes=1, **kw)
+    assert len(checked) > 3
+    assert any(kept < n for n, kept in checked) and any(kept > 0 for _, kept in checked)
+    # the oblique slabs with sparse random brick scores, live rays and mixed tiles: a lone brick that
+    # matters may lie anywhere in a ray's rectangle
+    assert len(calls) == 4
+    rng = np.random.default_rng(5)
+    for plan, s2_shape, alive_shape, tile_pix, Pa, Pb, B, nbu, nbv, planes in calls:
+        for _ in range(6):
+            S2 = (rng.random(s2_shape) < 0.04).astype(np.float32)
+            alive = rng.random(alive_shape) < 0.6
+            mixed = rng.random((plan.NA // plan.tile, plan.NB // plan.tile)) < 0.4
+            np.testing.assert_array_equal(real(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes=planes),
+                                          reference(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, planes))
+
+
 @pytest.mark.parametrize("engine", ENGINES)
 def test_default_termination_bound(colon, engine):
     vol, _ = colon

@@ -1459,7 +1459,11 @@ def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, p
     """For tiles with some terminated rays: does any *live* ray of the tile meet a non-empty brick?
 
     ``planes`` = (m0, m1): count only rays that sample some plane m0 <= m < m1.  Only the live
-    rays of the mixed tiles are looked at.
+    rays of the mixed tiles are looked at.  A ray's bricks span a range along u set by its row and
+    one along v set by its column, so the maxima over the u ranges are taken once per row of the
+    intermediate image (a few passes over a (rows, bricks along v) array) and each live ray then
+    looks up its v range in its row's maxima (chest CT, CT-Bone shaded: 0.4 instead of 0.7 ms
+    per slab, the brick maxima gathered per ray and brick pair before).
     """
     NB = plan.NB
     tiles = np.flatnonzero(mixed.reshape(-1))
@@ -1481,17 +1485,18 @@ def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, p
     br = np.arange(NB, dtype=np.float64)
     ua = [mp[0] + mp[1] * ar for mp in maps]
     vb = [mp[2] + mp[3] * br for mp in maps]
-    bu0 = _brick_index(np.minimum(*ua), lo[0], hi[0], B, nbu)[a]
-    bu1 = _brick_index(np.maximum(*ua), lo[0], hi[0], B, nbu)[a]
+    bu0 = _brick_index(np.minimum(*ua), lo[0], hi[0], B, nbu)
+    bu1 = _brick_index(np.maximum(*ua), lo[0], hi[0], B, nbu)
+    row_max = S2[bu0]  # (NA, nbv): per row, the brick maxima over its u range
+    for du in range(1, int((bu1 - bu0).max()) + 1):
+        np.maximum(row_max, S2[np.minimum(bu0 + du, bu1)], out=row_max)
     bv0 = _brick_index(np.minimum(*vb), lo[1], hi[1], B, nbv)[b]
     bv1 = _brick_index(np.maximum(*vb), lo[1], hi[1], B, nbv)[b]
-    ku = int((bu1 - bu0).max()) + 1
-    kv = int((bv1 - bv0).max()) + 1
-    val = np.zeros(pix.shape, S2.dtype)
-    for du in range(ku):
-        ii = np.minimum(bu0 + du, bu1)
-        for dv in range(kv):
-            np.maximum(val, S2[ii, np.minimum(bv0 + dv, bv1)], out=val)
+    flat = row_max.reshape(-1)
+    at = a * row_max.shape[1]
+    val = flat.take(at + bv0)
+    for dv in range(1, int((bv1 - bv0).max()) + 1):
+        np.maximum(val, flat.take(at + np.minimum(bv0 + dv, bv1)), out=val)
     need = np.zeros(tiles.size, bool)
     need[owner[val > 0.5]] = True
     out = np.zeros(mixed.shape, bool)
@@ -1998,7 +2003,8 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     end (``mode.merge_behind``: the *over* operator of premultiplied RGBA, which is associative).
     A run's rays stop by the opacity of the runs in front as well, read from their shared states
     before every :data:`FRONT_READ_EVERY_SLABS` slabs (they only gain opacity, so a stale read costs
-    samples, never stops a ray too early).  Unlike row bands, no plane is resampled twice and no per-plane work is repeated.
+    samples, never stops a ray too early).  Unlike row bands, no plane is resampled twice and no
+    per-plane work is repeated.
     Compared with one process a ray may take samples behind the point where one process stops it,
     so the images differ by less than the early-termination bound ``1 - termination`` (and the
     importance focus mask, which marks the rays that sampled the focus, may hold such rays too).
