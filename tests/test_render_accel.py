@@ -142,6 +142,35 @@ def test_reclassifying_after_a_tf_change_reads_no_voxels(colon):
     assert r1.stats["samples_skipped"] > 0
 
 
+def test_a_composites_brick_scores_are_kept_with_the_grid_by_its_opacity_table(colon):
+    """The transposed brick scores of a composite render stay with the brick grid, found again by
+    the opacity table's content: classifiers made afresh from one preset share them, another preset
+    or view axis gets its own, they cannot be written to, and the images are those of scores made
+    afresh."""
+    vol, _ = colon
+    g = brick_grid(vol.voxels, brick=8)
+    g.__dict__.pop("_brick_scores_uvp", None)
+    cam = view_camera(vol, view="ap", size=32)
+    first = render(vol, camera=cam, mode="dvr", tf="CT-Bone", engine="shearwarp", processes=1)
+    kept = dict(g.__dict__["_brick_scores_uvp"])
+    assert len(kept) == 1
+    again = render(vol, camera=cam, mode="dvr", tf="CT-Bone", engine="shearwarp", processes=1)
+    assert g.__dict__["_brick_scores_uvp"] == kept  # the same arrays: not made again
+    np.testing.assert_array_equal(again.image, first.image)
+    (scores,) = kept.values()
+    assert not scores.flags.writeable
+    render(vol, camera=cam, mode="dvr", tf="CT-Lung", engine="shearwarp", processes=1)
+    render(vol, camera=view_camera(vol, view="lateral", size=32), mode="dvr", tf="CT-Bone", engine="shearwarp",
+           processes=1)
+    assert len(g.__dict__["_brick_scores_uvp"]) == 3
+    g.__dict__.pop("_brick_scores_uvp")
+    fresh = render(vol, camera=cam, mode="dvr", tf="CT-Bone", engine="shearwarp", processes=1)
+    np.testing.assert_array_equal(fresh.image, first.image)
+    # MIP's scores are its bricks' maxima: found again per render (nothing to keep)
+    render(vol, camera=cam, mode="mip", engine="shearwarp", processes=1)
+    assert len(g.__dict__["_brick_scores_uvp"]) == 1
+
+
 # ----------------------------------------------------------------------------- ERT and skipping
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("preset,view", [("CT-Colon-Wall", "ap"), ("CT-Bone", "lateral"), ("CT-Lung", "ap")])

@@ -345,6 +345,11 @@ class Mode:
         :meth:`skip_measure` (or 0.5 when that is None).  None: never skip."""
         return None
 
+    def brick_score_key(self):
+        """What :meth:`brick_score` depends on besides the grid, as a hashable key under which the
+        engine may keep the scores for the next renders, or None (found again for every render)."""
+        return None
+
     def skip_measure(self, st):
         """Per-ray threshold for :meth:`brick_score` (None: the constant 0.5)."""
         return None
@@ -683,6 +688,10 @@ class Composite(Mode):
 
     def brick_score(self, grid):
         return (~self.cls.zero_between(grid.vmin, grid.vmax)).astype(np.float32)
+
+    def brick_score_key(self):
+        # where the opacity table is zero depends on the table and its value range alone
+        return ("composite", self.cls.fingerprint)
 
     def finish(self, st):
         rgba = st["rgba"]

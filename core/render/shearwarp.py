@@ -2207,13 +2207,30 @@ def _slab_ranges(plan, mode, brick: int):
 
 
 def _brick_scores_uvp(plan, mode, bricks, skipping):
-    """The mode's brick scores in (u, v, p) order, or None where nothing is skipped (once per plan)."""
+    """The mode's brick scores in (u, v, p) order, or None where nothing is skipped (once per plan).
+
+    Where the mode says what its scores depend on (:meth:`.Mode.brick_score_key`: a composite's
+    opacity table), they are kept with the brick grid for the next renders, as the occluded share
+    is (a composite's scores took 1.2 ms of every render, in the parent and again in each worker).
+    """
 
     def make():
         score = mode.brick_score(bricks) if (skipping and bricks is not None) else None
         return None if score is None else np.ascontiguousarray(np.transpose(score, plan.perm))
 
-    return plan.memo(("brick_scores_uvp", id(mode), id(bricks), bool(skipping)), make)
+    key = mode.brick_score_key() if (skipping and bricks is not None) else None
+    if key is None:
+        return plan.memo(("brick_scores_uvp", id(mode), id(bricks), bool(skipping)), make)
+    known = bricks.__dict__.setdefault("_brick_scores_uvp", {})  # two threads at once: made twice, same
+    key = (key, tuple(int(x) for x in plan.perm))
+    hit = known.get(key)
+    if hit is None:
+        hit = make()
+        hit.setflags(write=False)  # shared by the renders that follow
+        if len(known) > 32:
+            known.clear()
+        known[key] = hit
+    return hit
 
 
 def _slab_counts(plan, bounds) -> np.ndarray:
