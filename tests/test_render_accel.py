@@ -171,6 +171,35 @@ def test_a_composites_brick_scores_are_kept_with_the_grid_by_its_opacity_table(c
     assert len(g.__dict__["_brick_scores_uvp"]) == 1
 
 
+@pytest.mark.parametrize("view", ["ap", "lateral", "oblique"])
+def test_slab_layer_means_are_the_means_over_each_slabs_bricks(colon, view):
+    """``_slab_layer_means`` (prefix sums per brick layer) against the mean over each slab's own
+    block of the brick grid, of the scores and of the share above 0.5."""
+    from voxel_voyage.core.render import shearwarp as sw
+    from voxel_voyage.core.render.api import build_mode
+    from voxel_voyage.core.render.geometry import clip_region
+
+    vol, _ = colon
+    cam = (view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48) if view == "oblique"
+           else view_camera(vol, view=view, size=48))
+    cls = make_classifier(load_preset("CT-Bone"), hu_min=-1024, hu_max=3071, size=4096)
+    mode = build_mode("dvr", classifier=cls, tf=cls, shading=None)
+    plan = sw.view_plan(vol, cam, clip_region(vol), 1.0)
+    grid = brick_grid(vol.voxels, brick=8)
+    S = sw._brick_scores_uvp(plan, mode, grid, True)
+    ms, starts, ends = sw._slab_ranges(plan, mode, 8)
+    lo_p, hi_p, n_bp = plan.lo_uvp[2], plan.hi_uvp[2], S.shape[2]
+    want_mean, want_share = [], []
+    for si in range(starts.size):
+        b = sw._brick_index(plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]])), lo_p, hi_p, 8, n_bp)
+        block = S[:, :, min(b):max(b) + 1]
+        want_mean.append(float(np.mean(block, dtype=np.float64)))
+        want_share.append(float(np.mean(block > 0.5)))
+    np.testing.assert_allclose(sw._slab_layer_means(plan, S, ms, starts, ends, 8), want_mean, rtol=1e-12)
+    np.testing.assert_allclose(sw._slab_layer_means(plan, S, ms, starts, ends, 8, above=0.5), want_share, rtol=1e-12)
+    assert max(want_share) > 0 and min(want_share) < 1  # the case is real: some bricks matter, not all
+
+
 # ----------------------------------------------------------------------------- ERT and skipping
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("preset,view", [("CT-Colon-Wall", "ap"), ("CT-Bone", "lateral"), ("CT-Lung", "ap")])

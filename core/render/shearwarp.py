@@ -1925,7 +1925,7 @@ def _depth_chunks(plan, S_uvp, ms, starts, ends, brick: int, n_chunks: int) -> l
     bounds = np.concatenate([ms[starts], [int(ms[ends[-1] - 1]) + 1]])
     samples = _slab_counts(plan, bounds).reshape(n, -1).sum(axis=1).astype(np.float64)
     if S_uvp is not None:
-        samples *= [float(np.mean(layers > 0.5)) for layers in _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick)]
+        samples *= _slab_layer_means(plan, S_uvp, ms, starts, ends, brick, above=0.5)
     n_chunks = max(1, min(int(n_chunks), n))
     total = float(samples.sum())
     if total <= 0 or n_chunks == 1:
@@ -2256,18 +2256,23 @@ def _slab_order(plan, mode, S_uvp, ms, starts, ends, brick: int) -> list:
     # modes that skip by a running value override skip_measure (X-ray's skipping does not depend on it)
     if S_uvp is None or not getattr(mode, "order_free", False) or type(mode).skip_measure is Mode.skip_measure:
         return list(range(n))
-    score = np.array([float(np.mean(layers)) for layers in _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick)])
+    score = _slab_layer_means(plan, S_uvp, ms, starts, ends, brick)
     return [int(i) for i in np.argsort(-score, kind="stable")]
 
 
-def _slab_layer_scores(plan, S_uvp, ms, starts, ends, brick: int):
-    """Per slab, the brick scores of the brick layers (along p) that its planes lie in."""
+def _slab_layer_means(plan, S_uvp, ms, starts, ends, brick: int, *, above=None) -> np.ndarray:
+    """Per slab, the mean brick score over the brick layers (along p) that its planes lie in; with
+    ``above``, the share of those bricks whose score exceeds it.  One sum per layer and prefix sums
+    (a mean over every slab's block of the grid took 1.5 ms of a render before its workers start)."""
     n_bp = S_uvp.shape[2]
     lo_p, hi_p = plan.lo_uvp[2], plan.hi_uvp[2]
-    for si in range(int(starts.size)):
-        P = plan.P_of(np.array([ms[starts[si]], ms[ends[si] - 1]]))
-        b0, b1 = _brick_index(P, lo_p, hi_p, brick, n_bp)
-        yield S_uvp[:, :, min(b0, b1):max(b0, b1) + 1]
+    first = _brick_index(plan.P_of(ms[starts].astype(np.float64)), lo_p, hi_p, brick, n_bp)
+    last = _brick_index(plan.P_of(ms[ends - 1].astype(np.float64)), lo_p, hi_p, brick, n_bp)
+    b0, b1 = np.minimum(first, last), np.maximum(first, last)
+    vals = S_uvp if above is None else (S_uvp > above)
+    per_layer = vals.sum(axis=(0, 1), dtype=np.float64)
+    cum = np.concatenate([[0.0], np.cumsum(per_layer)])
+    return (cum[b1 + 1] - cum[b0]) / (float(S_uvp.shape[0] * S_uvp.shape[1]) * (b1 - b0 + 1))
 
 
 def _plan_tiles(plan):
