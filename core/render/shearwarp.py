@@ -1462,7 +1462,7 @@ def _mixed_tiles_needed(plan, S2, mixed, alive, tile_pix, Pa, Pb, B, nbu, nbv, p
     rays of the mixed tiles are looked at.  A ray's bricks span a range along u set by its row and
     one along v set by its column, so the maxima over the u ranges are taken once per row of the
     intermediate image (a few passes over a (rows, bricks along v) array) and each live ray then
-    looks up its v range in its row's maxima (chest CT, CT-Bone shaded: 0.4 instead of 0.7 ms
+    looks up its v range in its row's maxima (chest CT, CT-Bone shaded: 0.5 instead of 0.7 ms
     per slab, the brick maxima gathered per ray and brick pair before).
     """
     NB = plan.NB
