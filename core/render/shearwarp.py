@@ -1983,14 +1983,22 @@ def _occluded_share(plan, mode, bricks) -> float:
     if fingerprint is None:
         return mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
     key = (fingerprint, mode.termination, axis, plan.sigma > 0, round(brick_mm, 9))
-    known = bricks.__dict__.setdefault("_occluded_shares", {})  # two threads at once: found twice, same value
-    share = known.get(key)
-    if share is None:
-        share = mode.occluded_share(bricks, axis, plan.sigma, brick_mm)
+    return _kept_with_grid(bricks, "_occluded_shares", key,
+                           lambda: mode.occluded_share(bricks, axis, plan.sigma, brick_mm))
+
+
+def _kept_with_grid(bricks, name: str, key, make):
+    """``make()``, kept with the brick grid ``bricks`` under ``name`` and ``key`` (content, not
+    identity: what depends on a transfer function is found again by its tables), at most 33 entries
+    a name.  Two threads at once may make it twice: the same value."""
+    known = bricks.__dict__.setdefault(name, {})
+    hit = known.get(key)
+    if hit is None:
+        hit = make()
         if len(known) > 32:
             known.clear()
-        known[key] = share
-    return share
+        known[key] = hit
+    return hit
 
 
 def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes: int):
@@ -2221,16 +2229,13 @@ def _brick_scores_uvp(plan, mode, bricks, skipping):
     key = mode.brick_score_key() if (skipping and bricks is not None) else None
     if key is None:
         return plan.memo(("brick_scores_uvp", id(mode), id(bricks), bool(skipping)), make)
-    known = bricks.__dict__.setdefault("_brick_scores_uvp", {})  # two threads at once: made twice, same
-    key = (key, tuple(int(x) for x in plan.perm))
-    hit = known.get(key)
-    if hit is None:
-        hit = make()
-        hit.setflags(write=False)  # shared by the renders that follow
-        if len(known) > 32:
-            known.clear()
-        known[key] = hit
-    return hit
+
+    def make_kept():
+        score = make()
+        score.setflags(write=False)  # shared by the renders that follow
+        return score
+
+    return _kept_with_grid(bricks, "_brick_scores_uvp", (key, tuple(int(x) for x in plan.perm)), make_kept)
 
 
 def _slab_counts(plan, bounds) -> np.ndarray:
