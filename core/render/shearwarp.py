@@ -1261,13 +1261,8 @@ class _PlaneContext(SampleContext):
             db = np.subtract(Rf[base + kbn:base + kbn + n], Rf[base - kbn:base - kbn + n]).take(sel)
             dm = np.subtract(Nf[base:base + n], Pf[base:base + n]).take(sel)
             return da, db, dm
-        da = Rf[base + ka:].take(sel)
-        da -= Rf[base - ka:].take(sel)
-        db = Rf[base + kbn:].take(sel)
-        db -= Rf[base - kbn:].take(sel)
-        dm = Nf[base:].take(sel)
-        dm -= Pf[base:].take(sel)
-        return da, db, dm
+        return _shifted_differences(sel, ((Rf[base + ka:], Rf[base - ka:]), (Rf[base + kbn:], Rf[base - kbn:]),
+                                          (Nf[base:], Pf[base:])))
 
     def _differences(self, sel):
         """(da, db, dm, dm_scale): the neighbour differences of the samples ``sel`` along a and b (over
@@ -3034,6 +3029,17 @@ def _gradient_batch(plan, G, Y, m_base: int, items, rect, km: int):
     return _PlaneBatch(Y[m_first - m_base:m_last - m_base + 1], blocks, ctx=ctx)
 
 
+def _shifted_differences(sel, pairs):
+    """``plus.take(sel) - minus.take(sel)`` for each ``(plus, minus)`` pair of 1D views shifted by a
+    neighbour offset (the differences of span-numbered samples ``sel``)."""
+    out = []
+    for plus, minus in pairs:
+        d = plus.take(sel)
+        d -= minus.take(sel)
+        out.append(d)
+    return tuple(out)
+
+
 class _SlabSpanContext(_PlaneContext):
     """Gradients of span-numbered samples of consecutive planes of one array ``Y``: ``sel`` counts
     from ``base`` in its memory, and the neighbours along a, b and m lie ka, kb rows and km planes
@@ -3050,13 +3056,7 @@ class _SlabSpanContext(_PlaneContext):
 
     def _differences(self, sel):
         Yf, b = self._Yf, self._base
-        oa, ob, om = self._offsets
-        da = Yf[b + oa:].take(sel)
-        da -= Yf[b - oa:].take(sel)
-        db = Yf[b + ob:].take(sel)
-        db -= Yf[b - ob:].take(sel)
-        dm = Yf[b + om:].take(sel)
-        dm -= Yf[b - om:].take(sel)
+        da, db, dm = _shifted_differences(sel, [(Yf[b + o:], Yf[b - o:]) for o in self._offsets])
         return da, db, dm, np.float32(0.5) / np.float32(self.km)
 
     def _p_index(self, sel):
