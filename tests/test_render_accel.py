@@ -264,6 +264,125 @@ def test_live_rays_kept_between_slabs_give_the_image_of_finding_them_every_slab(
     assert kept.stats["rays_terminated_early"] > 0
 
 
+def _composited_rows(monkeypatch):
+    """A counter of the sample rows composited into states by the batched paths (their one helper)."""
+    from voxel_voyage.core.render import modes
+
+    count = {"rows": 0}
+    into = modes._composite_into_rows
+
+    def counted_into(flat, idx, rows, weigh=None):
+        count["rows"] += int(np.size(idx))
+        return into(flat, idx, rows, weigh)
+
+    monkeypatch.setattr(modes, "_composite_into_rows", counted_into)
+    return count
+
+
+STOP_PATHS = ["batches", "shaded batches", "plane by plane", "shaded plane by plane", "compact", "shaded compact",
+              "perspective", "two processes"]
+
+
+def _stop_render(vol, path, monkeypatch, **kw):
+    """(images, rows composited, stats, stopped rays handed to regions) of two renders by ``path``,
+    with ``STOP_EACH_RAY`` off and on; the last counts the stopped rays inside the active tiles of
+    the regions composited (one process), where the render stops each ray."""
+    from voxel_voyage.core.render import parallel, shearwarp
+
+    cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=48,
+                      perspective=path == "perspective", **({"fov_deg": 30} if path == "perspective" else {}))
+    if path.startswith("shaded"):
+        kw["shading"] = "post"
+    if path.endswith("plane by plane"):
+        monkeypatch.setattr(shearwarp, "UNSHADED_PLANE_BATCHES", False)
+        monkeypatch.setattr(shearwarp, "_SHADE_BATCH_PLANES", 1)
+    if path.endswith("compact"):
+        monkeypatch.setattr(shearwarp, "COMPACT_EXTRA_COST", -1e9)  # every region compact
+    if path == "two processes":
+        kw["processes"] = 2
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)  # row bands
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED", -1.0)
+        # workers forked per render, so that they see STOP_EACH_RAY as set (kept ones keep theirs)
+        monkeypatch.setattr(parallel, "KEEP_WORKERS", False)
+    kw.setdefault("processes", 1)
+    count = _composited_rows(monkeypatch)
+    real = shearwarp._process_region
+    handed = {"stopped": 0}
+
+    def spy(plan, mode, vox, st, st_flat, stats, active, *args, alive=None, **more):
+        if alive is not None:
+            pix = np.repeat(np.repeat(active, plan.tile, axis=0), plan.tile, axis=1)
+            handed["stopped"] += int(np.count_nonzero(pix & ~alive))
+            np.testing.assert_array_equal(alive, st["rgba"][..., 3] < np.float32(mode.termination))
+        return real(plan, mode, vox, st, st_flat, stats, active, *args, alive=alive, **more)
+
+    monkeypatch.setattr(shearwarp, "_process_region", spy)
+    images, rows, stats, stopped = [], [], [], []
+    for stop in (False, True):
+        monkeypatch.setattr(shearwarp, "STOP_EACH_RAY", stop)
+        count["rows"] = handed["stopped"] = 0
+        res = render(vol, camera=cam, engine="shearwarp", step_mm=0.6, **kw)
+        images.append(res.image)
+        rows.append(count["rows"])
+        stats.append(res.stats)
+        stopped.append(handed["stopped"])
+    return images, rows, stats, stopped
+
+
+@pytest.mark.parametrize("path", STOP_PATHS)
+def test_rays_stopped_at_an_opaque_wall_take_no_samples_and_change_nothing(monkeypatch, path):
+    """A slab leaves out the samples of every ray stopped before it (``STOP_EACH_RAY``), also where
+    other rays of its tile go on: behind an opaque wall whose edge cuts the tiles, with the threshold
+    1.0 (a ray stops at opacity 1 exactly, so what it leaves out adds exact zeros), the image is the
+    same bit for bit in every path, the regions are handed the stopped rays of their live tiles, and
+    the batched paths composite far fewer samples."""
+    n = (40, 44, 36)
+    vox = np.full(n, -1000.0, np.float32)
+    vox[:, 6:10, :] = 1000.0      # the wall: opaque (alpha per mm >= 1) ...
+    vox[23:, 6:10, :] = -1000.0   # ... over part of the view only, its edge across tiles
+    vox[:, 14:40, :] = 150.0      # soft matter behind, everywhere
+    vol = Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT")
+    cls = ramp_classifier(0.0, 900.0, 2.0)
+    assert cls.any_opaque
+    (no_stop, stop), (rows_all, rows_kept), (st_all, st_kept), (_, stopped) = _stop_render(
+        vol, path, monkeypatch, mode="dvr", tf=cls, early_termination=1.0)
+    assert float(no_stop[..., 3].max()) >= 1.0 - 1e-6 and float(no_stop[..., 3].min()) < 0.9  # rays behind the wall and not
+    np.testing.assert_array_equal(stop, no_stop)
+    assert st_kept["samples_brute_force"] == st_all["samples_brute_force"]
+    if path != "two processes":  # (the workers' regions are out of the spy's sight)
+        assert stopped > 0
+    if "batches" in path:
+        assert rows_kept < 0.8 * rows_all, (rows_kept, rows_all)
+    if path.endswith("compact"):
+        # compact groups leave the stopped rays out of their gathers: their samples count as terminated
+        assert st_kept["samples"] < st_all["samples"]
+        assert st_kept["samples_terminated"] > st_all["samples_terminated"]
+
+
+@pytest.mark.parametrize("path", STOP_PATHS)
+def test_rays_stopped_in_live_tiles_stay_within_the_termination_bound(colon, monkeypatch, path):
+    """On the phantom with CT-Bone, leaving out the samples of each stopped ray changes no pixel by
+    more than 1 - threshold against stopping whole tiles only; two processes (row bands) give the
+    image of one."""
+    vol, _ = colon
+    (no_stop, stop), (rows_all, rows_kept), _, (_, stopped) = _stop_render(vol, path, monkeypatch, mode="dvr",
+                                                                          tf="CT-Bone")
+    assert np.all(np.isfinite(stop))
+    np.testing.assert_allclose(stop, no_stop, rtol=0, atol=1.0 - 0.99 + 1e-6)
+    assert float(np.abs(stop - no_stop).max()) > 0  # some rays did stop within live tiles
+    if "batches" in path:
+        assert rows_kept < rows_all
+    if path == "two processes":
+        from voxel_voyage.core.render import shearwarp
+
+        cam = view_camera(vol, view=None, azimuth_deg=30, elevation_deg=20, size=48)
+        one = render(vol, camera=cam, engine="shearwarp", step_mm=0.6, mode="dvr", tf="CT-Bone", processes=1)
+        assert shearwarp.STOP_EACH_RAY
+        np.testing.assert_allclose(stop, one.image, rtol=0, atol=2e-6)
+    else:
+        assert stopped > 0
+
+
 def test_mixed_tiles_are_kept_where_a_live_ray_meets_a_brick_that_matters(colon, monkeypatch):
     """``_mixed_tiles_needed`` (tiles with some terminated rays) in real renders against a ray-by-ray
     reference: a tile is kept where one of its live rays that samples the slab has, inside its own

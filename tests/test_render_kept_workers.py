@@ -308,16 +308,19 @@ def _cam(vol):
 
 @pytest.mark.parametrize("kind", ["bands", "split", "runs"])
 def test_kept_workers_render_the_image_of_workers_forked_per_render(colon, kind, monkeypatch):
-    # bands: unshaded composite; split: MIP (order-free); runs: shaded composite (depth runs)
+    # bands: composite in row bands; split: MIP (order-free); runs: shaded composite (depth runs)
     kw = {"bands": dict(mode="dvr", tf="CT-Bone"), "split": dict(mode="mip"),
           "runs": dict(mode="dvr", tf="CT-Bone", shading="post")}[kind]
     monkeypatch.setattr(shearwarp, "BAND_REBALANCE_MIN_SHARE", 1e9)  # the same band cut every time
-    monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)  # bands: row bands
+    if kind == "bands":  # row bands (CT-Bone is shaded: its limit is DEPTH_RUNS_MAX_OCCLUDED)
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", -1.0)
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED", -1.0)
     cam = _cam(colon)
     one = render(colon, camera=cam, step_mm=1.0, processes=1, **kw)
     monkeypatch.setattr(parallel, "KEEP_WORKERS", False)
     forked = render(colon, camera=cam, step_mm=1.0, processes=2, **kw)
     assert forked.stats["processes"] == 2 and forked.stats["kept_workers"] == 0
+    assert (forked.stats.get("depth_runs", 0) > 1) == (kind == "runs")
     monkeypatch.setattr(parallel, "KEEP_WORKERS", True)
     kept = [render(colon, camera=cam, step_mm=1.0, processes=2, **kw) for _ in range(3)]
     pids = parallel.kept_workers()["pids"]

@@ -829,7 +829,7 @@ def test_a_slab_of_planes_resampled_at_once_equals_the_planes_one_by_one(monkeyp
     seen = []
     real = sw._dense_gradient_slab_t
 
-    def spy(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect):
+    def spy(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect, **kw):
         if isinstance(plane, sw._TransposedPlanes) and not seen:
             Y = plane.slab(m0 - km, m1 - 1 + km)
             assert Y is not None and Y.flags.c_contiguous
@@ -837,7 +837,7 @@ def test_a_slab_of_planes_resampled_at_once_equals_the_planes_one_by_one(monkeyp
             for i, m in enumerate(range(m0 - km, m1 + km)):
                 np.testing.assert_array_equal(Y[i], one(m))
             seen.append(Y.shape)
-        return real(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect)
+        return real(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect, **kw)
 
     from voxel_voyage.core.render.api import build_mode
 
@@ -866,8 +866,8 @@ def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, cas
     taken = {"n": 0}
     real = modes.Composite.sample_planes
 
-    def spy(self, state_rows, batch, length):
-        done = real(self, state_rows, batch, length)
+    def spy(self, state_rows, batch, length, **kw):
+        done = real(self, state_rows, batch, length, **kw)
         taken["n"] += bool(done)
         return done
 

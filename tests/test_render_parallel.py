@@ -65,8 +65,9 @@ def test_forked_bands_on_the_phantom_with_effort_control(colon):
         four = render(vol, camera=c, step_mm=1.0, processes=4, **kw)
         assert four.stats["processes"] >= 2
         # beta-acceleration's coarse tiles are composited in compact regions, whose boxes depend on
-        # the bands: rays that early termination stopped may stop at another plane there
-        tol = (1.0 - 0.99) if kw.get("beta") else 2e-6
+        # the bands: rays that early termination stopped may stop at another plane there; and a depth
+        # run behind others stops its rays by their states as last read (_run_depth_chunks)
+        tol = (1.0 - 0.99) if kw.get("beta") or four.stats.get("depth_runs", 0) > 1 else 2e-6
         np.testing.assert_allclose(four.image, one.image, rtol=1e-6, atol=tol)
         for key in ("samples_brute_force", "samples", "samples_skipped", "rays_terminated_early"):
             assert four.stats[key] >= 0

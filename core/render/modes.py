@@ -640,6 +640,9 @@ class Composite(Mode):
             return None
         return st["rgba"][..., 3] < np.float32(self.termination)
 
+    #: the engine may leave out the samples of rays that :meth:`alive` reports stopped
+    stops_each_ray = True
+
     depth_ordered = True
 
     def merge_behind(self, st, back, *, consume: bool = False):
@@ -895,7 +898,7 @@ class Composite(Mode):
         _composite_into_rows(rows, sel, sub)
         return True
 
-    def sample_planes(self, state_rows, batch, length) -> bool:
+    def sample_planes(self, state_rows, batch, length, *, alive_rows=None) -> bool:
         """Post-classified samples of one length on several consecutive planes at once (``batch``:
         the engine's planes, see ``shearwarp._PlaneBatch``): the samples within the opaque hull are
         selected, looked up and (with gradient effects) shaded for all the planes in one set of
@@ -903,7 +906,13 @@ class Composite(Mode):
         rows of the state).  A shaded plane's work then costs a dozen numpy calls instead of some
         seventy.  False, with nothing done, where this does not apply (gradient effects without a
         gradient context, pre-classified or pre-integrated values, per-sample lengths, or a table
-        opaque for every value: the plane-by-plane paths take those)."""
+        opaque for every value: the plane-by-plane paths take those).
+
+        ``alive_rows``: where given, a bool (n,) per row of the state, True for the rays still going
+        on (as at the slab's start): only their samples are taken.  The engine stops a tile only
+        when all its rays have, and in the chest CT's CT-Bone render 39 % of the samples composited
+        were of rays already past the threshold.  (Marking the rays that reach it here, batch by
+        batch, cost more than it saved: 1.01-1.05x the time unshaded, 0.98-1.015x shaded.)"""
         if not (self.value_source == "scalar" and self.pre is None and np.isscalar(length)
                 and (batch.ctx is not None or not self.needs_gradient)):
             return False
@@ -916,6 +925,8 @@ class Composite(Mode):
         flat = batch.values
         m = _hull_mask(flat, lo, hi)
         batch.clear(m)
+        if alive_rows is not None and self.termination is not None:
+            batch.keep_rays(m, alive_rows)
         cand = np.flatnonzero(m)  # however many: the mask is paid for, and the lookups are per candidate
         if cand.size == 0:
             return True

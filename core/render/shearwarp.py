@@ -2457,7 +2457,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 act_r = np.zeros_like(active)
                 act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
                 _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
-                                tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done)
+                                tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done,
+                                alive=alive if STOP_EACH_RAY and getattr(mode, "stops_each_ray", False) else None)
             if kept_alive is not None:
                 for (ta0, ta1, tb0, tb1) in boxes:
                     pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
@@ -2476,6 +2477,11 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
     stats["samples_coarsened"] = max(0, stats["samples_brute_force"] - stats["samples"] - stats["samples_skipped"]
                                      - stats["samples_terminated"])
 
+
+#: a slab takes no samples of the rays that have stopped before it, in the modes that allow that
+#: (``Mode.stops_each_ray``); else every ray of a tile goes on until all of them have stopped (chest CT,
+#: CT-Bone: 39 % of the samples composited were of rays already past the threshold)
+STOP_EACH_RAY = True
 
 #: which rays are still alive is kept from slab to slab and found again over the boxes a slab
 #: composited only (False: over the whole image for every slab, as a check: the same images)
@@ -2632,8 +2638,9 @@ COMPACT_EXTRA_COST = 20.0
 
 
 def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level, rects_m, m0, m1, G, tile_pix,
-                    cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done):
-    """Resample and composite one slab over one box of active tiles."""
+                    cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done, alive=None):
+    """Resample and composite one slab over one box of active tiles (``alive``: where given, a bool
+    image of the rays still going on; every path leaves out the samples of the others)."""
     NA, NB, T = plan.NA, plan.NB, plan.tile
     needs_grad = mode.needs_gradient
     needs_prev = mode.needs_prev
@@ -2728,16 +2735,16 @@ def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level
         plane.want(range(m_first_needed, m_last_needed + 1))
     if use_dense and simple:
         stats["dense_slabs"] += 1
-        _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect)
+        _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=alive)
     elif use_dense:
         stats["dense_slabs"] += 1
-        _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect)
+        _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect, alive=alive)
     else:
         stats["compact_slabs"] += 1
         if simple:
             plane = _TransposedPlanes(plan, blk, rect, stats)
         _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix,
-                      cnt_tile, lblk, nearest, km, transposed=isinstance(plane, _TransposedPlanes))
+                      cnt_tile, lblk, nearest, km, transposed=isinstance(plane, _TransposedPlanes), alive=alive)
 
 
 #: a region takes a view of the kept slab-order volume (:func:`.sampling.slab_order_volume`) when its
@@ -2790,7 +2797,7 @@ def _preclassify_block(plan, mode, data, G):
     return mode.voxel_channels(vals, grad_fn, view)
 
 
-def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect):
+def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km, crect, alive=None):
     ra0, ra1, rb0, rb1 = rect
     ca0, ca1, cb0, cb1 = crect
     needs_grad = mode.needs_gradient
@@ -2799,8 +2806,9 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
     is_par = not plan.perspective
     tr = getattr(plane, "transposed", False)  # planes (nb, na): samples are views of their transpose
     if tr and is_par and needs_grad and not needs_prev and lblk is None and not plan.need_mask:
-        _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect)
+        _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect, alive=alive)
         return
+    alive_blk = _stopped_some(alive, crect)
     prev_rect = plan.valid_rect(m0 - 1)
     for m in range(m0, m1):
         vr = plan.valid_rect(m)
@@ -2828,6 +2836,9 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
             n_valid = int(np.count_nonzero(ctx.valid))
         else:
             n_valid = (a1 - a0) * (b1 - b0)
+        if alive_blk is not None:
+            ctx.valid = alive_blk[a0 - ca0:a1 - ca0, b0 - cb0:b1 - cb0] if ctx.valid is None \
+                else ctx.valid & alive_blk[a0 - ca0:a1 - ca0, b0 - cb0:b1 - cb0]
         if needs_prev:
             ctx.prev = Rprev[sub[::-1]].T if tr else Rprev[sub]
             if plan.need_mask:
@@ -2845,6 +2856,16 @@ def _dense_slab(plan, mode, st, stats, plane, rect, m0, m1, G, lblk, nearest, km
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += n_valid
         prev_rect = vr
+
+
+def _stopped_some(alive, crect):
+    """The block ``crect`` of the bool image ``alive`` (the rays still going on) where some of them
+    have stopped, else None (no rays to leave out)."""
+    if alive is None:
+        return None
+    ca0, ca1, cb0, cb1 = crect
+    blk = alive[ca0:ca1, cb0:cb1]
+    return None if blk.all() else blk
 
 
 _PIXEL16 = np.dtype((np.void, 16))
@@ -2876,7 +2897,7 @@ def _swapped(src):
     return out
 
 
-def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect):
+def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, crect, alive=None):
     """:func:`_dense_slab` for gradient modes on transposed planes, in a transposed copy of the state.
 
     The samples of a plane are then a row block of the (nb, na) plane and the state rows match them,
@@ -2898,6 +2919,12 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
     else:
         oa, ob = ca0, cb0
         acc_t = {k: _swapped(arr[ca0:ca1, cb0:cb1]) for k, arr in st.items()}
+    # the rays still going on, in the layout of acc_t (None: all of them)
+    alive_t = None
+    going = _stopped_some(alive, crect)
+    if going is not None:
+        alive_t = np.zeros(next(iter(acc_t.values())).shape[:2], bool)
+        alive_t[cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa] = going.T
     length = np.float32(plan.delta)
     todo = []
     for m in range(m0, m1):
@@ -2914,6 +2941,8 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
         ctx = _PlaneContext(plan, G, Rp, R, Rn, su, sv, m + plan.off, km,
                             dense=(a1 - a0, b0 - rb0, a0 - ra0, a0, b0), transposed=True, state_transposed=True,
                             block_rows=b1 - b0)
+        if alive_t is not None:
+            ctx.valid = alive_t[b0 - ob:b1 - ob, a0 - oa:a1 - oa]
         mode.sample(s_loc, v, length, ctx)
         stats["samples"] += (a1 - a0) * (b1 - b0)
 
@@ -2924,6 +2953,7 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
             one_plane(m, a0, a1, b0, b1, plane(m), plane(m - km), plane(m + km))
     else:
         state_rows = {k: arr.reshape((-1,) + arr.shape[2:]) for k, arr in acc_t.items()}
+        alive_rows = None if alive_t is None else alive_t.reshape(-1)
         # windows of planes small enough to hold at once (each resamples its own -+km neighbours)
         per_plane = 4 * (rb1 - rb0) * (ra1 - ra0)
         span = max(_SHADE_BATCH_PLANES, int(SLAB_PLANES_MAX_BYTES // per_plane) - 2 * km)
@@ -2941,7 +2971,7 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
                 while j < len(window) and window[j][0] < window[i][0] + _SHADE_BATCH_PLANES:
                     j += 1
                 batch = None if Y is None else _gradient_batch(plan, G, Y, m_base, window[i:j], rect, km)
-                if batch is not None and mode.sample_planes(state_rows, batch, length):
+                if batch is not None and mode.sample_planes(state_rows, batch, length, alive_rows=alive_rows):
                     stats["samples"] += batch.n_valid
                 else:
                     for m, a0, a1, b0, b1 in window[i:j]:
@@ -2990,6 +3020,15 @@ class _PlaneBatch:
         self.n_valid = sum((r1 - r0) * (c1 - c0) for r0, r1, c0, c1 in blocks.values())
         self._blocks = blocks
         self._shape = (n, nb, na)
+
+    def keep_rays(self, mask, rays) -> None:
+        """``mask &= rays`` plane by plane, in place: ``rays`` a bool (n,) per row of the state."""
+        n, nb, na = self._shape
+        ps = nb * na
+        r = rays[self.state_shift:self.state_shift + ps]
+        for i in range(n):
+            seg = mask[i * ps:(i + 1) * ps]
+            seg &= r
 
     def clear(self, mask) -> None:
         """False, in place, at the positions of the span ``mask`` outside every plane's block."""
@@ -3087,7 +3126,7 @@ def _sparse_planes_ok(plan, mode, lblk, nearest) -> bool:
     return mode.value_source == "scalar" and lblk is None and not nearest and not plan.perspective
 
 
-def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
+def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=None):
     """One slab over ``crect`` for the modes of :func:`_transposed_ok`, in a transposed copy of the state.
 
     Planes are resampled ``_BATCH_PLANES`` at a time over ``crect`` by :func:`_resample_t_batch`
@@ -3109,6 +3148,10 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
     prep = _PreparedPlanes(plan, blk, [t[0] for t in todo], crect) if _BATCH_PLANES > 1 else None
     batched = UNSHADED_PLANE_BATCHES and hasattr(mode, "sample_planes")
     state_rows = {k: arr.reshape((-1,) + arr.shape[2:]) for k, arr in acc_t.items()} if batched else None
+    # the rays still going on, in the layout of acc_t (None: all of them)
+    going = _stopped_some(alive, crect)
+    alive_t = None if going is None else _swapped(going)
+    alive_rows = None if alive_t is None else alive_t.reshape(-1)
     for c in range(0, len(todo), _BATCH_PLANES):
         chunk = todo[c:c + _BATCH_PLANES]
         Y = None
@@ -3123,7 +3166,7 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
             if batched:
                 blocks = {n: (b0 - ub0, b1 - ub0, a0 - ca0, a1 - ca0) for n, (m, a0, a1, b0, b1) in enumerate(chunk)}
                 batch = _PlaneBatch(Y, blocks, state_shift=(ub0 - cb0) * (ca1 - ca0))
-                if mode.sample_planes(state_rows, batch, length):
+                if mode.sample_planes(state_rows, batch, length, alive_rows=alive_rows):
                     stats["samples"] += batch.n_valid
                     continue
         for n, (m, a0, a1, b0, b1) in enumerate(chunk):
@@ -3133,6 +3176,7 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect):
             else:
                 R = Y[n, b0 - ub0:b1 - ub0, a0 - ua0:a1 - ua0]
             s_loc = {k: arr[b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0] for k, arr in acc_t.items()}
+            ctx.valid = None if alive_t is None else alive_t[b0 - cb0:b1 - cb0, a0 - ca0:a1 - ca0]
             mode.sample(s_loc, R, length, ctx)
             stats["samples"] += (a1 - a0) * (b1 - b0)
     for k, arr in st.items():
@@ -3218,8 +3262,9 @@ class _TransposedPlanes:
 
 
 def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, interior, level, tile_pix, cnt_tile,
-                  lblk, nearest, km, transposed: bool = False):
-    """Gather the active tiles' rays into compact groups and composite them plane by plane.
+                  lblk, nearest, km, transposed: bool = False, alive=None):
+    """Gather the active tiles' rays into compact groups and composite them plane by plane
+    (``alive``: where given, only the rays it marks True; the others' samples count as terminated).
 
     ``transposed``: ``plane(m)`` returns (nb, na) C-order planes (:class:`_TransposedPlanes`), for the
     modes of :func:`_transposed_ok` only (no gradients, previous samples or labels).
@@ -3241,6 +3286,15 @@ def _compact_slab(plan, mode, st_flat, stats, plane, rect, m0, m1, G, active, in
             if sel.size == 0:
                 continue
             pix = tile_pix[sel].reshape(-1)
+            if alive is not None:
+                going = alive.reshape(-1)[pix]
+                if not going.all():
+                    gone = pix[~going]
+                    left = np.minimum(plan.me.reshape(-1)[gone], m1) - np.maximum(plan.mf.reshape(-1)[gone], m0)
+                    stats["samples_terminated"] += int(np.maximum(left, 0).sum()) // (1 << int(lev))
+                    pix = pix[going]
+                    if pix.size == 0:
+                        continue
             pa = pix // NB
             pb = pix % NB
             if transposed:
