@@ -633,3 +633,43 @@ def test_rows_products_equal_matmul():
     v = rng.normal(size=3)
     np.testing.assert_allclose(rows_times(x, m), x @ m, rtol=1e-12)
     np.testing.assert_allclose(rows_dot(x, v), x @ v, rtol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n_fronts=st.integers(1, 3), termination=st.sampled_from([0.5, 0.9, 0.99, 1.0]))
+def test_a_run_behind_stops_its_rays_where_the_light_of_all_runs_up_to_it_falls_to_the_threshold(seed, n_fronts,
+                                                                                                    termination):
+    """``Composite.front_limit`` / ``alive_behind``: a ray behind fronts of transmittance T goes on
+    while T (1 - alpha) > 1 - termination (float64 reference; within float32 rounding of that
+    boundary either answer is right), fronts that let no light through stop every ray behind them,
+    and clear fronts leave ``alive``."""
+    from voxel_voyage.core.render.modes import Composite
+
+    rng = np.random.default_rng(seed)
+    mode = Composite(ramp_classifier(-600, 400, 0.2), termination=termination)
+    shape = (7, 9)
+
+    def state(alpha):
+        rgba = np.zeros(shape + (4,), np.float32)
+        rgba[..., 3] = alpha
+        return {"rgba": rgba}
+
+    def alphas():
+        a = rng.random(shape).astype(np.float32)
+        a[rng.random(shape) < 0.2] = 0.0
+        a[rng.random(shape) < 0.1] = 1.0
+        return a
+
+    fronts = [state(alphas()) for _ in range(n_fronts)]
+    own = state(alphas())
+    limit = mode.front_limit(fronts)
+    got = mode.alive_behind(own, limit)
+    trans = np.prod([1.0 - f["rgba"][..., 3].astype(np.float64) for f in fronts], axis=0)
+    light = trans * (1.0 - own["rgba"][..., 3].astype(np.float64))
+    want = light > 1.0 - termination
+    near = np.abs(light - (1.0 - termination)) <= 1e-6
+    assert np.array_equal(got[~near], want[~near])
+    assert not np.any(got[trans == 0.0])
+    clear = [state(np.zeros(shape, np.float32))]
+    np.testing.assert_array_equal(mode.alive_behind(own, mode.front_limit(clear)), mode.alive(own))
+    assert mode.front_limit([]) is None

@@ -372,12 +372,13 @@ class Mode:
         ``axis`` (``sigma`` +1: increasing indices first), bricks ``brick_mm`` deep (0: nothing is)."""
         return 0.0
 
-    def front_transmittance(self, fronts):
-        """Per ray, the light the partial states ``fronts`` (the depth ranges in front) let through, or None."""
+    def front_limit(self, fronts):
+        """Per ray, what :meth:`alive_behind` needs to know of the partial states ``fronts`` (the depth
+        ranges in front), or None (nothing)."""
         return None
 
-    def alive_behind(self, st, front_trans):
-        """:meth:`alive` of the rays of ``st`` behind depth ranges that let ``front_trans`` through."""
+    def alive_behind(self, st, limit):
+        """:meth:`alive` of the rays of ``st`` behind depth ranges of which :meth:`front_limit` gave ``limit``."""
         return self.alive(st)
 
     def finish(self, st) -> dict:
@@ -672,22 +673,28 @@ class Composite(Mode):
         stop = -math.log(max(1e-12, 1.0 - float(self.termination)))
         return float(np.count_nonzero(matter & (before > stop))) / n
 
-    def front_transmittance(self, fronts):
-        """The front states only gain opacity: a stale read of one still being filled stops no ray too early."""
+    def front_limit(self, fronts):
+        """Per ray, the opacity of its own range at which it stops: a ray stops once the transmittance
+        of all the ranges up to its own, ``T_front (1 - alpha)``, falls to ``1 - termination``, that
+        is at ``alpha >= 1 - (1 - termination) / T_front`` (-inf where the fronts let no light
+        through, NaN there with the threshold 1: both stop every ray).  Found once per read of the
+        fronts, so that :meth:`alive_behind`, asked more often, takes one pass.  The front states
+        only gain opacity: a stale read of one still being filled stops no ray too early."""
         if self.termination is None or not fronts:
             return None
         trans = np.subtract(np.float32(1.0), fronts[0]["rgba"][..., 3])
         for f in fronts[1:]:
             trans *= np.float32(1.0) - f["rgba"][..., 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(np.float32(1.0 - self.termination), trans, out=trans)
+        np.subtract(np.float32(1.0), trans, out=trans)
         return trans
 
-    def alive_behind(self, st, front_trans):
-        """A ray stops once the opacity of all the ranges up to this one reaches the threshold."""
-        if self.termination is None or front_trans is None:
+    def alive_behind(self, st, limit):
+        """The rays whose opacity is below ``limit`` (:meth:`front_limit`)."""
+        if self.termination is None or limit is None:
             return self.alive(st)
-        trans = np.subtract(np.float32(1.0), st["rgba"][..., 3])
-        trans *= front_trans
-        return trans > np.float32(1.0 - self.termination)
+        return st["rgba"][..., 3] < limit
 
     def brick_score(self, grid):
         return (~self.cls.zero_between(grid.vmin, grid.vmax)).astype(np.float32)

@@ -2351,11 +2351,11 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
         counted_dead = np.zeros((NTa, NTb), bool)
         # (alive, live rays per tile) of st, kept from slab to slab and found again only over the tile
-        # boxes a slab composited (the state changes nowhere else); behind runs in front, by the
-        # transmittance of those read every FRONT_READ_EVERY_SLABS slabs (they are being filled meanwhile:
-        # a stale read only lets rays go on that they have stopped)
+        # boxes a slab composited (the state changes nowhere else); behind runs in front, by what
+        # Mode.front_limit found of those, read every FRONT_READ_EVERY_SLABS slabs (they are being
+        # filled meanwhile: a stale read only lets rays go on that they have stopped)
         kept_alive = None
-        front_trans = None
+        front_limit = None
         slabs_since_front = 0
         for si in slab_ids:
             if not 0 <= si < n_slabs:
@@ -2369,15 +2369,15 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 stats["slabs_skipped"] += 1
                 continue
             cnt_tile = cnt_slabs[si]
-            if fronts and (front_trans is None or slabs_since_front >= FRONT_READ_EVERY_SLABS):
-                front_trans = mode.front_transmittance(fronts)
+            if fronts and (front_limit is None or slabs_since_front >= FRONT_READ_EVERY_SLABS):
+                front_limit = mode.front_limit(fronts)
                 slabs_since_front = 0
                 kept_alive = None
             slabs_since_front += 1
             if kept_alive is not None:
                 alive, n_alive = kept_alive
             else:
-                alive = mode.alive(st) if front_trans is None else mode.alive_behind(st, front_trans)
+                alive = mode.alive(st) if front_limit is None else mode.alive_behind(st, front_limit)
                 # live rays per tile, one pass: any (the tile goes on) and all (no per-ray look needed)
                 n_alive = None if alive is None else _tile_count(alive, T)
                 if alive is not None and KEEP_ALIVE_BETWEEN_SLABS:
@@ -2463,8 +2463,8 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 for (ta0, ta1, tb0, tb1) in boxes:
                     pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
                     box_st = {k: v[pix] for k, v in st.items()}
-                    box_alive = (mode.alive(box_st) if front_trans is None
-                                 else mode.alive_behind(box_st, front_trans[pix]))
+                    box_alive = (mode.alive(box_st) if front_limit is None
+                                 else mode.alive_behind(box_st, front_limit[pix]))
                     alive[pix] = box_alive
                     n_alive[ta0:ta1, tb0:tb1] = _tile_count(box_alive, T)
             stats["samples_skipped"] += int(cnt_tile[empty & ~done].sum())
