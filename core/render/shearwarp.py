@@ -2633,8 +2633,14 @@ def _split_regions(active, gap: int = 1):
 #: dense planes are numbered by span and batched, 20 instead of 5 measured 0.87-0.89x the time of a
 #: one-process chest CT composite with CT-Bone, 0.71x with CT-AAA, 0.96x shaded, 0.93x on the
 #: phantom, 0.99-1.02x for the AP view and CT-Muscle, 1.00x with two processes (depth runs rarely
-#: go compact)
-COMPACT_EXTRA_COST = 20.0
+#: go compact).  Since dense regions leave out the samples of stopped rays (STOP_EACH_RAY), where
+#: those made their inactive tiles cost as much as active ones, 50 (a sixth of the box for
+#: compositing) instead of 20 measured 0.89x the time of the chest CT's AP CT-Colon-Wall in one
+#: process, 0.91x in two, its oblique CT-Colon-Wall 0.83x (35: 1.01x), oblique CT-Bone and MIP
+#: 0.98-1.00x (their regions, and the phantom's CT-Colon-Wall, were dense already); dense
+#: everywhere: 1.05x on the chest CT's AP CT-Colon-Wall.  The samples counted grow (the chest CT's
+#: AP CT-Colon-Wall 24.0 M instead of 15.7 M): a dense region counts its inactive tiles'.
+COMPACT_EXTRA_COST = 50.0
 
 
 def _process_region(plan, mode, vox, st, st_flat, stats, active, interior, level, rects_m, m0, m1, G, tile_pix,
