@@ -359,6 +359,51 @@ def test_rays_stopped_at_an_opaque_wall_take_no_samples_and_change_nothing(monke
         assert st_kept["samples_terminated"] > st_all["samples_terminated"]
 
 
+@pytest.mark.parametrize("processes", [1, 2])
+def test_every_ray_stopped_with_samples_left_counts_once_as_terminated_early(monkeypatch, processes):
+    """With each ray stopping by itself, ``rays_terminated_early`` counts the rays one by one: looking
+    through an opaque wall (threshold 1.0) at matter behind it, exactly the rays that reached
+    opacity 1 (every one of them has samples left behind the wall), in one process and in two (row
+    bands and depth runs); stopping whole tiles only counts fewer."""
+    from voxel_voyage.core.render import modes, parallel, shearwarp
+
+    n = (40, 44, 36)
+    vox = np.full(n, -1000.0, np.float32)
+    vox[:, 6:10, :] = 1000.0
+    vox[23:, 6:10, :] = -1000.0
+    vox[:, 14:40, :] = 150.0
+    vol = Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT")
+    cls = ramp_classifier(0.0, 900.0, 2.0)
+    cam = view_camera(vol, view="ap", size=48)
+    monkeypatch.setattr(parallel, "KEEP_WORKERS", False)  # workers see the constants set here
+    finals = []
+    real = modes.Composite.finish
+
+    def spy(self, st):
+        finals.append(np.array(st["rgba"][..., 3]))
+        return real(self, st)
+
+    monkeypatch.setattr(modes.Composite, "finish", spy)
+    counts = {}
+    for runs in ((False, True) if processes > 1 else (False,)):
+        limit = 1.0 if runs else -1.0
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED_UNSHADED", limit)
+        monkeypatch.setattr(shearwarp, "DEPTH_RUNS_MAX_OCCLUDED", limit)
+        for stop in (True, False):
+            monkeypatch.setattr(shearwarp, "STOP_EACH_RAY", stop)
+            finals.clear()
+            res = render(vol, camera=cam, engine="shearwarp", mode="dvr", tf=cls, early_termination=1.0,
+                         step_mm=0.6, processes=processes)
+            assert (res.stats.get("depth_runs", 0) > 1) == runs
+            counts[runs, stop] = (res.stats["rays_terminated_early"], int(np.count_nonzero(finals[-1] >= 1.0)))
+    for (runs, stop), (counted, opaque) in counts.items():
+        assert opaque > 100
+        if stop:
+            assert counted == opaque, (runs, counted, opaque)
+        else:
+            assert 0 < counted < opaque, (runs, counted, opaque)
+
+
 @pytest.mark.parametrize("path", STOP_PATHS)
 def test_rays_stopped_in_live_tiles_stay_within_the_termination_bound(colon, monkeypatch, path):
     """On the phantom with CT-Bone, leaving out the samples of each stopped ray changes no pixel by

@@ -52,6 +52,9 @@ class RenderResult:
     stats : dict
         ``seconds``, ``samples``, ``samples_skipped``, ``rays_terminated_early``,
         ``samples_terminated``, ``samples_brute_force``, ``engine``, ``step_mm`` ...
+        ``rays_terminated_early``: the rays that early termination stopped while they still had
+        samples ahead (slice order, compositing: each ray by itself, found at the start of the slab
+        after the one where it stopped; other modes: the rays of tiles that stopped whole).
     extras : dict
         ``coverage`` (H, W) (1 where rays met the volume), X-ray
         ``transmission`` (Beer-Lambert ``exp(-image)``), iso ``depth_mm``,

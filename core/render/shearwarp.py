@@ -2347,9 +2347,22 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         if slab_ids is None:
             slab_ids = _slab_order(plan, mode, S_uvp, ms, starts, ends, B)
         chunks = [(st, slab_ids, ())]
+    # rays that stop by themselves (STOP_EACH_RAY) are counted one by one, when a slab finds them
+    # stopped with samples left; else by the tiles that stop whole
+    per_ray = STOP_EACH_RAY and getattr(mode, "stops_each_ray", False)
+    me_flat = me.reshape(-1)
+
+    def terminated(rays):
+        """Count (or mark, in ``dead_rays``) the rays ``rays`` (flat pixel numbers) as stopped early."""
+        if dead_rays is None:
+            stats["rays_terminated_early"] += int(rays.size)
+        else:
+            dead_rays.reshape(-1)[rays] = True
+
     for st, slab_ids, fronts in chunks:
         st_flat = {k: a.reshape((NA * NB,) + a.shape[2:]) for k, a in st.items()}
         counted_dead = np.zeros((NTa, NTb), bool)
+        was_alive = None  # per ray: the rays going on at the start of the previous slab composited
         # (alive, live rays per tile) of st, kept from slab to slab and found again only over the tile
         # boxes a slab composited (the state changes nowhere else); behind runs in front, by what
         # Mode.front_limit found of those, read every FRONT_READ_EVERY_SLABS slabs (they are being
@@ -2387,16 +2400,21 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
             else:
                 t_alive = np.ones((NTa, NTb), bool)
             dead = in_slab & ~t_alive
-            newly = dead & ~counted_dead
-            if np.any(newly):
-                # the rays of the newly dead tiles that still had samples from here on
-                pix = tile_pix[np.flatnonzero(newly.reshape(-1))].reshape(-1)
-                gone = pix[(me.reshape(-1)[pix] > np.maximum(mf.reshape(-1)[pix], m0)) & ~alive.reshape(-1)[pix]]
-                if dead_rays is None:
-                    stats["rays_terminated_early"] += int(gone.size)
-                else:
-                    dead_rays.reshape(-1)[gone] = True
-                counted_dead |= newly
+            if per_ray and alive is not None:
+                # the rays stopped since the last slab (or, behind runs in front, stopped by them) that
+                # still had samples from here on
+                gone = np.flatnonzero(~alive if was_alive is None else was_alive & ~alive)
+                gone = gone[me_flat[gone] > m0]
+                if gone.size:
+                    terminated(gone)
+                was_alive = alive.copy()
+            else:
+                newly = dead & ~counted_dead
+                if np.any(newly):
+                    # the rays of the newly dead tiles that still had samples from here on
+                    pix = tile_pix[np.flatnonzero(newly.reshape(-1))].reshape(-1)
+                    terminated(pix[(me_flat[pix] > np.maximum(mf.reshape(-1)[pix], m0)) & ~alive.reshape(-1)[pix]])
+                    counted_dead |= newly
             active = in_slab & t_alive
             Pa, Pb, (bu_lo, bu_hi, bv_lo, bv_hi), (bp_a, bp_b) = plan.view_memo(
                 ("tile_brick_ranges", m0, m1, needs_prev, B), lambda: _tile_brick_ranges(plan, m0, m1, needs_prev, B))
