@@ -2347,8 +2347,9 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
         if slab_ids is None:
             slab_ids = _slab_order(plan, mode, S_uvp, ms, starts, ends, B)
         chunks = [(st, slab_ids, ())]
-    # rays that stop by themselves (STOP_EACH_RAY) are counted one by one, when a slab finds them
-    # stopped with samples left; else by the tiles that stop whole
+    # rays that stop by themselves (STOP_EACH_RAY): the regions leave out their samples, and they are
+    # counted one by one, when a slab finds them stopped with samples left; else by the tiles that
+    # stop whole
     per_ray = STOP_EACH_RAY and getattr(mode, "stops_each_ray", False)
     me_flat = me.reshape(-1)
 
@@ -2476,7 +2477,7 @@ def _run_slabs(plan, volume, mode, st, stats, *, interpolation, skipping, bricks
                 act_r[ta0:ta1, tb0:tb1] = active[ta0:ta1, tb0:tb1]
                 _process_region(plan, mode, vox, st, st_flat, stats, act_r, interior, level, rects_m, m0, m1, G,
                                 tile_pix, cnt_tile, lab_vox, nearest, km, grad_margin, pre, dense_fraction, done,
-                                alive=alive if STOP_EACH_RAY and getattr(mode, "stops_each_ray", False) else None)
+                                alive=alive if per_ray else None)
             if kept_alive is not None:
                 for (ta0, ta1, tb0, tb1) in boxes:
                     pix = (slice(ta0 * T, ta1 * T), slice(tb0 * T, tb1 * T))
