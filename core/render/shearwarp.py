@@ -2893,6 +2893,21 @@ def _stopped_some(alive, crect):
     return None if blk.all() else blk
 
 
+def _going_transposed(alive, crect, shape, oa: int, ob: int):
+    """The rays still going on of the block ``crect`` of the bool image ``alive``, in the layout of a
+    transposed copy of the state of ``shape`` whose item (r, c) is ray (oa + c, ob + r), False
+    outside ``crect``; None where all of them go on (:func:`_stopped_some`)."""
+    going = _stopped_some(alive, crect)
+    if going is None:
+        return None
+    ca0, ca1, cb0, cb1 = crect
+    if tuple(shape) == (cb1 - cb0, ca1 - ca0) and (oa, ob) == (ca0, cb0):
+        return _swapped(going)
+    out = np.zeros(shape, bool)
+    out[cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa] = going.T
+    return out
+
+
 _PIXEL16 = np.dtype((np.void, 16))
 
 
@@ -2944,12 +2959,7 @@ def _dense_gradient_slab_t(plan, mode, st, stats, plane, rect, m0, m1, G, km, cr
     else:
         oa, ob = ca0, cb0
         acc_t = {k: _swapped(arr[ca0:ca1, cb0:cb1]) for k, arr in st.items()}
-    # the rays still going on, in the layout of acc_t (None: all of them)
-    alive_t = None
-    going = _stopped_some(alive, crect)
-    if going is not None:
-        alive_t = np.zeros(next(iter(acc_t.values())).shape[:2], bool)
-        alive_t[cb0 - ob:cb1 - ob, ca0 - oa:ca1 - oa] = going.T
+    alive_t = _going_transposed(alive, crect, next(iter(acc_t.values())).shape[:2], oa, ob)
     length = np.float32(plan.delta)
     todo = []
     for m in range(m0, m1):
@@ -3173,9 +3183,7 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=None
     prep = _PreparedPlanes(plan, blk, [t[0] for t in todo], crect) if _BATCH_PLANES > 1 else None
     batched = UNSHADED_PLANE_BATCHES and hasattr(mode, "sample_planes")
     state_rows = {k: arr.reshape((-1,) + arr.shape[2:]) for k, arr in acc_t.items()} if batched else None
-    # the rays still going on, in the layout of acc_t (None: all of them)
-    going = _stopped_some(alive, crect)
-    alive_t = None if going is None else _swapped(going)
+    alive_t = _going_transposed(alive, crect, (cb1 - cb0, ca1 - ca0), ca0, cb0)
     alive_rows = None if alive_t is None else alive_t.reshape(-1)
     for c in range(0, len(todo), _BATCH_PLANES):
         chunk = todo[c:c + _BATCH_PLANES]
