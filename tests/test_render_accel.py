@@ -329,6 +329,18 @@ def _stop_render(vol, path, monkeypatch, **kw):
     return images, rows, stats, stopped
 
 
+def _opaque_wall():
+    """(volume, table): air, an opaque wall (alpha per mm >= 1) across part of the view at y 6-10, its
+    edge cutting the tiles, and soft matter behind it everywhere (y 14-40)."""
+    vox = np.full((40, 44, 36), -1000.0, np.float32)
+    vox[:, 6:10, :] = 1000.0
+    vox[23:, 6:10, :] = -1000.0
+    vox[:, 14:40, :] = 150.0
+    cls = ramp_classifier(0.0, 900.0, 2.0)
+    assert cls.any_opaque
+    return Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT"), cls
+
+
 @pytest.mark.parametrize("path", STOP_PATHS)
 def test_rays_stopped_at_an_opaque_wall_take_no_samples_and_change_nothing(monkeypatch, path):
     """A slab leaves out the samples of every ray stopped before it (``STOP_EACH_RAY``), also where
@@ -336,14 +348,7 @@ def test_rays_stopped_at_an_opaque_wall_take_no_samples_and_change_nothing(monke
     1.0 (a ray stops at opacity 1 exactly, so what it leaves out adds exact zeros), the image is the
     same bit for bit in every path, the regions are handed the stopped rays of their live tiles, and
     the batched paths composite far fewer samples."""
-    n = (40, 44, 36)
-    vox = np.full(n, -1000.0, np.float32)
-    vox[:, 6:10, :] = 1000.0      # the wall: opaque (alpha per mm >= 1) ...
-    vox[23:, 6:10, :] = -1000.0   # ... over part of the view only, its edge across tiles
-    vox[:, 14:40, :] = 150.0      # soft matter behind, everywhere
-    vol = Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT")
-    cls = ramp_classifier(0.0, 900.0, 2.0)
-    assert cls.any_opaque
+    vol, cls = _opaque_wall()
     (no_stop, stop), (rows_all, rows_kept), (st_all, st_kept), (_, stopped) = _stop_render(
         vol, path, monkeypatch, mode="dvr", tf=cls, early_termination=1.0)
     assert float(no_stop[..., 3].max()) >= 1.0 - 1e-6 and float(no_stop[..., 3].min()) < 0.9  # rays behind the wall and not
@@ -367,13 +372,7 @@ def test_every_ray_stopped_with_samples_left_counts_once_as_terminated_early(mon
     bands and depth runs); stopping whole tiles only counts fewer."""
     from voxel_voyage.core.render import modes, parallel, shearwarp
 
-    n = (40, 44, 36)
-    vox = np.full(n, -1000.0, np.float32)
-    vox[:, 6:10, :] = 1000.0
-    vox[23:, 6:10, :] = -1000.0
-    vox[:, 14:40, :] = 150.0
-    vol = Volume(vox, spacing_mm=(1.0, 1.0, 1.0), modality="CT")
-    cls = ramp_classifier(0.0, 900.0, 2.0)
+    vol, cls = _opaque_wall()
     cam = view_camera(vol, view="ap", size=48)
     monkeypatch.setattr(parallel, "KEEP_WORKERS", False)  # workers see the constants set here
     finals = []
