@@ -848,6 +848,63 @@ def test_a_slab_of_planes_resampled_at_once_equals_the_planes_one_by_one(monkeyp
     assert seen
 
 
+@pytest.mark.parametrize("mode", ["mip", "minip"])
+@pytest.mark.parametrize("skipping", [True, False])
+def test_mip_folding_a_batch_of_planes_gives_the_plane_by_plane_image(monkeypatch, mode, skipping):
+    """MIP and MinIP fold each batch of planes into one before it meets the state, each plane set to
+    the fill value outside its own valid rectangle: bit for bit the image of taking the planes one by
+    one (max and min are exact in any order), with the same samples counted, in an oblique view
+    whose planes' rectangles drift along each slab (so the fill is needed)."""
+    from voxel_voyage.core.render import shearwarp
+
+    rng = np.random.default_rng(7)
+    vox = rng.normal(0.0, 300.0, (40, 36, 30)).astype(np.float32)
+    vox[5:20, 8:30, 4:26] += 900.0  # a bright box, so that skipping has bricks to leave out
+    vol = Volume(voxels=vox, spacing_mm=(0.8, 1.1, 1.6))
+    cam = view_camera(vol, view=None, azimuth_deg=35, elevation_deg=25, size=48)
+    folded, real = [], shearwarp._stack_planes
+
+    def spy(mode_, acc_t, Y, chunk, *args):
+        rects = {t[1:] for t in chunk}
+        folded.append(len(rects) > 1)  # planes of one batch with different rectangles
+        return real(mode_, acc_t, Y, chunk, *args)
+
+    monkeypatch.setattr(shearwarp, "_stack_planes", spy)
+    kw = dict(mode=mode, step_mm=0.5, skipping=skipping, processes=1)
+    stacked = render(vol, camera=cam, **kw)
+    assert folded and any(folded)
+    monkeypatch.setattr(shearwarp, "STACK_PLANES", False)
+    one_by_one = render(vol, camera=cam, **kw)
+    np.testing.assert_array_equal(stacked.image, one_by_one.image)
+    assert stacked.stats["samples"] == one_by_one.stats["samples"]
+    assert stacked.stats["samples_skipped"] == one_by_one.stats["samples_skipped"]
+
+
+@settings(max_examples=60, deadline=None)
+@given(q=st.integers(1, 5), seed=st.integers(0, 2 ** 31 - 1), minimum=st.booleans())
+def test_reduce_planes_does_what_the_planes_one_by_one_do(q, seed, minimum):
+    """``reduce_planes`` of a stack against sampling its planes in turn, with fill values (which must
+    leave the state as it is) and infinities among the samples."""
+    from voxel_voyage.core.render.modes import MIP, MinIP
+
+    mode = MinIP() if minimum else MIP()
+    rng = np.random.default_rng(seed)
+    planes = rng.normal(0.0, 100.0, (q, 5, 6)).astype(np.float32)
+    planes[rng.random(planes.shape) < 0.3] = np.float32(mode.stack_fill)
+    planes[rng.random(planes.shape) < 0.05] = -np.float32(mode.stack_fill)
+    start = mode.init_state((5, 6))
+    start["acc"][rng.random((5, 6)) < 0.5] = rng.normal(0.0, 100.0)
+    one, folded = {"acc": start["acc"].copy()}, {"acc": start["acc"].copy()}
+    ctx = SampleContext()
+    for plane in planes:
+        mode.sample(one, plane, np.float32(0.5), ctx)
+    mode.sample(folded, mode.reduce_planes(planes), np.float32(0.5), ctx)
+    np.testing.assert_array_equal(folded["acc"], one["acc"])
+    still = {"acc": start["acc"].copy()}
+    mode.sample(still, np.full((5, 6), mode.stack_fill, np.float32), np.float32(0.5), ctx)
+    np.testing.assert_array_equal(still["acc"], start["acc"])
+
+
 @pytest.mark.parametrize("case", ["post-shaded", "gradient opacity", "contour", "gap in the hull", "anisotropic",
                                   "windows of planes", "unshaded"])
 def test_planes_shaded_in_batches_give_the_plane_by_plane_image(monkeypatch, case):

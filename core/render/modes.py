@@ -329,6 +329,10 @@ class Mode:
     #: the samples of a ray may be taken in any order: partial states of disjoint slabs of the same
     #: rays merge with :meth:`combine` (MIP, MinIP, X-ray, average; not front-to-back compositing)
     order_free = False
+    #: a value that leaves a ray's state as it is, so that :meth:`reduce_planes` may fold a stack of
+    #: planes of the same rays into one, with this value where a plane has no sample (None: the mode
+    #: takes its planes one by one)
+    stack_fill = None
 
     def init_state(self, shape) -> dict:
         raise NotImplementedError
@@ -339,6 +343,11 @@ class Mode:
     def alive(self, st):
         """Bool array: rays that may still change (None: all, no early termination)."""
         return None
+
+    def reduce_planes(self, planes):
+        """One plane whose :meth:`sample` does to the state what :meth:`sample` of each of ``planes``
+        ((q, ...) samples of the same rays) does in turn; only where :attr:`stack_fill` is set."""
+        raise NotImplementedError(f"{type(self).__name__} takes its planes one by one")
 
     def brick_score(self, grid):
         """Per-brick number; a brick matters to a ray only if its score exceeds the ray's
@@ -491,6 +500,8 @@ class MIP(Mode):
     order_free = True
     _fill = -np.inf
     _op = staticmethod(np.maximum)
+    #: a stack of planes folds into its elementwise maximum (exact: max is order-free)
+    stack_fill = -np.inf
 
     def __init__(self, *, background: float = 0.0):
         self.background = float(background)
@@ -500,6 +511,14 @@ class MIP(Mode):
 
     def sample(self, st, v, length, ctx):
         self._op(st["acc"], _apply_valid(v, ctx, np.float32(self._fill)), out=st["acc"])
+
+    def reduce_planes(self, planes):
+        if len(planes) == 1:
+            return planes[0]
+        out = self._op(planes[0], planes[1])
+        for plane in planes[2:]:
+            self._op(out, plane, out=out)
+        return out
 
     def brick_score(self, grid):
         return grid.vmax
@@ -523,6 +542,7 @@ class MinIP(MIP):
 
     name = "minip"
     _fill = np.inf
+    stack_fill = np.inf
     _op = staticmethod(np.minimum)
 
     def brick_score(self, grid):

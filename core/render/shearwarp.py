@@ -3161,6 +3161,40 @@ def _sparse_planes_ok(plan, mode, lblk, nearest) -> bool:
     return mode.value_source == "scalar" and lblk is None and not nearest and not plan.perspective
 
 
+#: MIP and MinIP fold each resampled batch of planes into one plane before it meets the state
+#: (:meth:`.Mode.reduce_planes`): one pass over the state per batch instead of one per plane
+STACK_PLANES = True
+
+
+def _stack_planes(mode, acc_t, Y, chunk, u_origin, c_origin, length, ctx) -> int:
+    """The batch ``Y`` ((q, nb, na) over the union of the planes' valid rectangles, whose corner is
+    ``u_origin`` = (ua0, ub0)) into the transposed state ``acc_t`` (corner ``c_origin`` = (ca0, cb0))
+    through one :meth:`.Mode.reduce_planes`.  Outside its own valid rectangle a plane is set to
+    :attr:`.Mode.stack_fill` first, so it leaves those rays as they are (``Y`` is changed).  Returns
+    the number of samples (the planes' valid rectangles)."""
+    ua0, ub0 = u_origin
+    ca0, cb0 = c_origin
+    fill = np.float32(mode.stack_fill)
+    n_samples = 0
+    nb, na = Y.shape[1:]
+    for n, (_m, a0, a1, b0, b1) in enumerate(chunk):
+        y = Y[n]
+        b0, b1, a0, a1 = b0 - ub0, b1 - ub0, a0 - ua0, a1 - ua0
+        if b0 > 0:
+            y[:b0] = fill
+        if b1 < nb:
+            y[b1:] = fill
+        if a0 > 0:
+            y[b0:b1, :a0] = fill
+        if a1 < na:
+            y[b0:b1, a1:] = fill
+        n_samples += (a1 - a0) * (b1 - b0)
+    s_loc = {k: arr[ub0 - cb0:ub0 - cb0 + nb, ua0 - ca0:ua0 - ca0 + na] for k, arr in acc_t.items()}
+    ctx.valid = None
+    mode.sample(s_loc, mode.reduce_planes(Y), length, ctx)
+    return n_samples
+
+
 def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=None):
     """One slab over ``crect`` for the modes of :func:`_transposed_ok`, in a transposed copy of the state.
 
@@ -3202,6 +3236,9 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=None
                 if mode.sample_planes(state_rows, batch, length, alive_rows=alive_rows):
                     stats["samples"] += batch.n_valid
                     continue
+            elif STACK_PLANES and mode.stack_fill is not None and alive_t is None and len(chunk) > 1:
+                stats["samples"] += _stack_planes(mode, acc_t, Y, chunk, (ua0, ub0), (ca0, cb0), length, ctx)
+                continue
         for n, (m, a0, a1, b0, b1) in enumerate(chunk):
             if Y is None:
                 R = _resample_t(plan, blk, m, (a0, a1, b0, b1))
