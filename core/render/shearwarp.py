@@ -3162,7 +3162,9 @@ def _sparse_planes_ok(plan, mode, lblk, nearest) -> bool:
 
 
 #: MIP and MinIP fold each resampled batch of planes into one plane before it meets the state
-#: (:meth:`.Mode.reduce_planes`): one pass over the state per batch instead of one per plane
+#: (:meth:`.Mode.reduce_planes`): one pass over the state per batch instead of one per plane (bit for
+#: bit the same image; one process: oblique MIP 0.90x the time on the chest CT, 0.96x on the phantom,
+#: MinIP 0.94x on the chest CT)
 STACK_PLANES = True
 
 
@@ -3200,8 +3202,9 @@ def _dense_transposed_slab(plan, mode, st, stats, blk, m0, m1, crect, alive=None
 
     Planes are resampled ``_BATCH_PLANES`` at a time over ``crect`` by :func:`_resample_t_batch`
     (else one by one over their valid rectangles by :func:`_resample_t`), in C order (nb, na), so the
-    per-sample work is aligned in-place ufuncs; each plane composites only its valid rectangle, and
-    the state is copied back once.
+    per-sample work is aligned in-place ufuncs; each plane composites only its valid rectangle (MIP
+    and MinIP fold a batch into one plane first, :func:`_stack_planes`), and the state is copied
+    back once.
     """
     ca0, ca1, cb0, cb1 = crect
     acc_t = {k: _swapped(arr[ca0:ca1, cb0:cb1]) for k, arr in st.items()}
