@@ -893,7 +893,8 @@ def test_reduce_planes_does_what_the_planes_one_by_one_do(q, seed, minimum):
     planes[rng.random(planes.shape) < 0.3] = np.float32(mode.stack_fill)
     planes[rng.random(planes.shape) < 0.05] = -np.float32(mode.stack_fill)
     start = mode.init_state((5, 6))
-    start["acc"][rng.random((5, 6)) < 0.5] = rng.normal(0.0, 100.0)
+    some = rng.random((5, 6)) < 0.5
+    start["acc"][some] = rng.normal(0.0, 100.0, (5, 6)).astype(np.float32)[some]
     one, folded = {"acc": start["acc"].copy()}, {"acc": start["acc"].copy()}
     ctx = SampleContext()
     for plane in planes:

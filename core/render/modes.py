@@ -500,8 +500,6 @@ class MIP(Mode):
     order_free = True
     _fill = -np.inf
     _op = staticmethod(np.maximum)
-    #: a stack of planes folds into its elementwise maximum (exact: max is order-free)
-    stack_fill = -np.inf
 
     def __init__(self, *, background: float = 0.0):
         self.background = float(background)
@@ -511,6 +509,12 @@ class MIP(Mode):
 
     def sample(self, st, v, length, ctx):
         self._op(st["acc"], _apply_valid(v, ctx, np.float32(self._fill)), out=st["acc"])
+
+    @property
+    def stack_fill(self):
+        # a stack of planes folds into its elementwise maximum (minimum), exact in any order; the
+        # value a ray's state starts from leaves it as it is
+        return self._fill
 
     def reduce_planes(self, planes):
         if len(planes) == 1:
@@ -542,7 +546,6 @@ class MinIP(MIP):
 
     name = "minip"
     _fill = np.inf
-    stack_fill = np.inf
     _op = staticmethod(np.minimum)
 
     def brick_score(self, grid):
