@@ -939,10 +939,10 @@ class Composite(Mode):
         opaque for every value: the plane-by-plane paths take those).
 
         ``alive_rows``: where given, a bool (n,) per row of the state, True for the rays still going
-        on (as at the slab's start): only their samples are taken.  The engine stops a tile only
-        when all its rays have, and in the chest CT's CT-Bone render 39 % of the samples composited
-        were of rays already past the threshold.  (Marking the rays that reach it here, batch by
-        batch, cost more than it saved: 1.01-1.05x the time unshaded, 0.98-1.015x shaded.)"""
+        on (as at the slab's start): only their samples are taken.  (When tiles stopped only once
+        all their rays had, 39 % of the samples composited in the chest CT's CT-Bone render were of
+        rays already past the threshold.  Marking the rays that reach it here, batch by batch, cost
+        more than it saved: 1.01-1.05x the time unshaded, 0.98-1.015x shaded.)"""
         if not (self.value_source == "scalar" and self.pre is None and np.isscalar(length)
                 and (batch.ctx is not None or not self.needs_gradient)):
             return False
