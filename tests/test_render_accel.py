@@ -93,6 +93,20 @@ def test_cover_boxes_are_tight_disjoint_and_cover_every_active_tile(seed, overhe
         assert base_area - area >= (len(boxes) - len(base)) * overhead
 
 
+def test_a_box_with_no_more_inactive_tiles_than_a_region_costs_stays_whole():
+    """No cut can save more tiles than a box's inactive ones (the parts' boxes keep every active
+    tile), so such a box is taken whole without looking for a cut; one more inactive tile than a
+    region costs, in a corner that one cut leaves out, and the box is cut."""
+    from voxel_voyage.core.render.shearwarp import _cover_boxes
+
+    active = np.ones((10, 10), bool)
+    active[:3, :4] = False  # an L: 12 inactive tiles in one corner, one cut saves all 12
+    assert _cover_boxes(active, 12.0) == [(0, 10, 0, 10)]
+    boxes = _cover_boxes(active, 11.0)
+    assert len(boxes) == 2
+    assert sum((a1 - a0) * (b1 - b0) for a0, a1, b0, b1 in boxes) == 88
+
+
 @settings(max_examples=40, deadline=None)
 @given(az=st.floats(-180, 180), el=st.floats(-80, 80), perspective=st.booleans(), clip=st.booleans())
 def test_vectorised_valid_rectangles_equal_the_per_plane_ones(az, el, perspective, clip):

@@ -2574,6 +2574,10 @@ def _cover_boxes(active, overhead_tiles: float):
         sub = active[a0:a1, b0:b1]
         h, w = sub.shape
         area = h * w
+        if area - int(np.count_nonzero(sub)) <= overhead_tiles:
+            # the parts' boxes hold every active tile, so no cut saves more than the inactive ones
+            out.append((a0, a1, b0, b1))
+            continue
         best = None
         for axis in (0, 1):
             m = sub if axis == 0 else sub.T
