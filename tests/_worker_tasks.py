@@ -80,3 +80,12 @@ def burn_cpu(seconds):
     while time.process_time() < end:
         pass
     return os.getpid()
+
+
+def grid_facts(grid, volume):
+    """What a worker sees of a brick grid sent with a task: its pid, the grid's brick and sums, and
+    whether it is the grid cached for the volume's voxels."""
+    from voxel_voyage.core.render.bricks import brick_grid
+
+    return (os.getpid(), int(grid.brick), float(grid.vmin.sum()), float(grid.vmax.sum()),
+            brick_grid(volume.voxels, brick=grid.brick) is grid)

@@ -101,6 +101,25 @@ def test_a_kept_worker_writes_into_shared_memory_made_after_its_fork():
     assert np.all(bufs[0][1:4] == 7.0) and np.all(bufs[1][:, 1] == 9.0)
 
 
+def test_arrays_of_one_shared_file_start_as_zeros_on_pages_of_their_own_and_travel_as_one():
+    ctx = wt.Holder([1.0])
+    parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=ctx)
+    a, b, c = parallel.shared_empties([((5, 3), np.float32), (7, np.bool_), ((2, 2, 2), np.int64)])
+    assert (a.shape, b.shape, c.shape) == ((5, 3), (7,), (2, 2, 2))
+    assert (a.dtype, b.dtype, c.dtype) == (np.float32, np.bool_, np.int64)
+    assert not a.any() and not b.any() and not c.any()
+    regions = {parallel._region_of(x)[0] for x in (a, b, c)}
+    assert len(regions) == 1  # one memory file
+    starts = [x.__array_interface__["data"][0] for x in (a, b, c)]
+    assert all(s % parallel.mmap.PAGESIZE == 0 for s in starts) and len(set(starts)) == 3
+    msg, fds = parallel._pack_task(wt.fill, (b, True), ctx)
+    assert len(fds) == 1
+    info = {}
+    counts = parallel.run_tasks([(wt.fill, (a, 2.0)), (wt.fill, (b[2:5], True))], context=ctx, info=info)
+    assert info["kept"] == 1 and counts == [15, 3]
+    assert np.all(a == 2.0) and b.tolist() == [False, False, True, True, True, False, False] and not c.any()
+
+
 def test_work_queues_and_stealing_ranges_travel_to_kept_workers():
     ctx = wt.Holder([0])
     parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=ctx)
@@ -333,6 +352,28 @@ def test_kept_workers_render_the_image_of_workers_forked_per_render(colon, kind,
         else:
             np.testing.assert_allclose(r.image, forked.image, rtol=0, atol=1e-6)
         np.testing.assert_allclose(r.image, one.image, atol=1.0 - 0.99 + 1e-6)
+
+
+def test_a_volumes_brick_grid_travels_to_kept_workers_by_reference(colon):
+    from voxel_voyage.core.render.bricks import BrickGrid, brick_grid
+
+    grid = brick_grid(colon.voxels, brick=8)
+    own = BrickGrid(brick=8, vmin=grid.vmin.copy(), vmax=grid.vmax.copy(), shape=grid.shape)
+    by_ref, _ = parallel._pack_task(wt.grid_facts, (grid, colon), colon)
+    by_value, _ = parallel._pack_task(wt.grid_facts, (own, colon), colon)
+    assert len(by_ref) < 500 < grid.vmin.nbytes < len(by_value)
+    ctx = shearwarp._worker_context(colon)
+    here, there = parallel.run_tasks([(wt.grid_facts, (grid, colon))] * 2, **ctx)
+    assert there[0] != here[0] and there[1:] == here[1:]  # the worker's own cached grid: the same values
+    assert there[4]
+    # a grid made after the worker's fork: the worker makes it too, with the same values
+    late = brick_grid(colon.voxels, brick=4)
+    here, there = parallel.run_tasks([(wt.grid_facts, (late, colon))] * 2, **ctx)
+    assert there[0] != here[0] and there[1:] == here[1:] and there[4]
+    # a grid of the caller's own travels by value
+    here, there = parallel.run_tasks([(wt.grid_facts, (own, colon))] * 2, **ctx)
+    assert there[1:4] == here[1:4] and not there[4] and not here[4]
+    assert parallel.kept_workers()["tasks_served"] == 3
 
 
 def test_a_new_volume_or_new_voxels_fork_new_workers_that_see_them(colon):

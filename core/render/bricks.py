@@ -89,6 +89,18 @@ class BrickGrid:
         """True for bricks whose every value has zero opacity under ``classifier`` (no voxel pass)."""
         return classifier.zero_between(self.vmin, self.vmax)
 
+    def _portable_ref(self, context):
+        """How a kept worker gets this grid (:func:`.parallel.run_tasks`): the grid cached for the
+        voxels of the task's context (a volume), which the worker has from its fork or else makes
+        once (the same values), instead of the grid pickled with what is kept with it: 0.6-0.9 MB
+        for the chest CT, 1.2 ms to pickle and 0.8 ms to send before the worker of every
+        two-process render could start, and the worker then found again what the parent keeps with
+        the grid.  None (pickled by value) where this is not the grid cached for those voxels."""
+        voxels = getattr(context, "voxels", None)
+        if not isinstance(voxels, np.ndarray) or _cached(voxels, self.brick) is not self:
+            return None
+        return _grid_in_worker, (int(self.brick),)
+
     def brick_of(self, index_coord: np.ndarray, axis: int) -> np.ndarray:
         """Brick index along ``axis`` of continuous index coordinates (clamped to the grid)."""
         nb = self.vmin.shape[axis]
@@ -127,6 +139,11 @@ def brick_grid(voxels: np.ndarray, *, brick: int = 8, progress=None) -> BrickGri
     grid = BrickGrid(brick=int(brick), vmin=vmin, vmax=vmax, shape=(nx, ny, nz))
     _store(voxels, brick, grid)
     return grid
+
+
+def _grid_in_worker(context, brick: int) -> BrickGrid:
+    """A kept worker's grid of its context's voxels (see :meth:`BrickGrid._portable_ref`)."""
+    return brick_grid(context.voxels, brick=brick)
 
 
 def label_masks(labels: np.ndarray, *, brick: int = 8) -> np.ndarray:

@@ -44,7 +44,7 @@ import weakref
 
 import numpy as np
 
-__all__ = ["fork_available", "choose_processes", "shared_empty", "run_forked", "run_tasks", "WorkQueue",
+__all__ = ["fork_available", "choose_processes", "shared_empty", "shared_empties", "run_forked", "run_tasks", "WorkQueue",
            "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
            "shutdown_workers", "renew_lock_in_children", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS",
            "KEEP_WORKERS_IN_BLENDER",
@@ -128,6 +128,25 @@ def shared_empty(shape, dtype=np.float32) -> np.ndarray:
     else:  # pragma: no cover - platforms without memory files
         buf = mmap.mmap(-1, n, flags=mmap.MAP_SHARED | mmap.MAP_ANONYMOUS)
     return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape)
+
+
+def shared_empties(specs) -> list:
+    """Uninitialised arrays of the ``(shape, dtype)`` pairs ``specs`` in one memory file of
+    :func:`shared_empty`, each on pages of its own (a page never written takes no memory, and reads
+    as zeros): one file to make, send to a kept worker (which maps it once) and close for all of
+    them.  (The chest CT's two-process composite made 16 files a render for its run states and ray
+    masks, most of them never written, and closed them in the 2 ms before its image was warped.)"""
+    page = mmap.PAGESIZE
+    layout = []
+    total = 0
+    for shape, dtype in specs:
+        dtype = np.dtype(dtype)
+        shape = tuple(int(n) for n in np.atleast_1d(shape))
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        layout.append((total, nbytes, shape, dtype))
+        total += -(-max(nbytes, 1) // page) * page
+    raw = shared_empty((max(total, 1),), np.uint8)
+    return [raw[off:off + nbytes].view(dtype).reshape(shape) for off, nbytes, shape, dtype in layout]
 
 
 def _region_of(arr: np.ndarray):
@@ -264,8 +283,7 @@ class StealingRanges(_ClosedOnExit):
             raise ValueError(f"max_ranges {max_ranges} is below the {len(bounds)} initial ranges")
         self._fcntl = fcntl
         # rows: next task, end (exclusive), first task; row 0 of `_count` holds the ranges in use
-        self._tab = shared_empty((max_ranges, 3), np.int64)
-        self._count = shared_empty((1,), np.int64)
+        self._tab, self._count = shared_empties([((max_ranges, 3), np.int64), ((1,), np.int64)])
         for r, (lo, hi) in enumerate(bounds):
             self._tab[r] = (lo, hi, lo)
         self._count[0] = len(bounds)
@@ -527,7 +545,8 @@ class SharedFd:
 class _TaskPickler(pickle.Pickler):
     """Pickles a task for a kept worker: ``context`` by reference, shared arrays by memory file and
     offset, :class:`SharedFd` by descriptor (collected in :attr:`fds`), objects with a
-    ``_portable_ref()`` method as the call that makes them again in the worker."""
+    ``_portable_ref(context)`` method as the call ``fn(context, *args)`` it returns as ``(fn, args)``,
+    which makes them again in the worker (where it returns None, the object is pickled by value)."""
 
     def __init__(self, file, context):
         super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
@@ -558,8 +577,10 @@ class _TaskPickler(pickle.Pickler):
             return None
         ref = getattr(obj, "_portable_ref", None)
         if ref is not None and not isinstance(obj, type):
-            fn, args = ref()
-            return ("ref", fn, args)
+            made = ref(self.context)
+            if made is not None:
+                fn, args = made
+                return ("ref", fn, args)
         return None
 
 

@@ -481,7 +481,7 @@ class ShearWarpPlan:
         """:meth:`band` for one render (the band's geometry is remembered with this view)."""
         return self.view_memo(("band", a_lo, a_hi, h_lo, h_hi), lambda: self.band(a_lo, a_hi, h_lo, h_hi)).for_render()
 
-    def _portable_ref(self):
+    def _portable_ref(self, context=None):
         """How a kept worker makes this plan again (:func:`.parallel.run_tasks`): from its own view
         cache, by the view's arguments (and the band's rows), never by pickling the plan."""
         args = self.__dict__.get("_view_args")
@@ -1882,7 +1882,9 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     brick, ms, starts, ends, S_uvp = _split_setup(plan, mode, stats, kw)
     order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
     # every worker's state is shared, so that each can skip by the others' partial maxima as well
-    states = [{k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()} for _ in range(processes)]
+    keys = list(st)
+    flat = iter(parallel.shared_empties([(st[k].shape, st[k].dtype) for _ in range(processes) for k in keys]))
+    states = [{k: next(flat) for k in keys} for _ in range(processes)]
     for w_st in states:
         for k, v in st.items():
             w_st[k][...] = v
@@ -1892,8 +1894,8 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
                  for n in range(processes)]
         results = parallel.run_tasks(tasks, info=info, **_worker_context(volume))
     _note_workers(stats, info)
-    for k, v in st.items():
-        v[...] = states[0][k]
+    for k in st:  # the first worker's state becomes the render's (no copy)
+        st[k] = states[0][k]
     for w_st in states[1:]:
         mode.combine(st, w_st)
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
@@ -2019,15 +2021,18 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     # fresh shared mappings read as zeros (and take no memory until written): copy the initial state
     # only where it is not all zeros
     nonzero = [k for k, v in st.items() if np.any(v)]
+    keys = list(st)
+    # one memory file for every run's state and every worker's ray mask (see shared_empties); the ray
+    # masks start as zeros (False) too
+    flat = iter(parallel.shared_empties([(st[k].shape, st[k].dtype) for _ in range(max_runs) for k in keys]
+                                        + [((plan.NA, plan.NB), np.bool_)] * processes))
     states = []
     for _ in range(max_runs):
-        r_st = {k: parallel.shared_empty(v.shape, v.dtype) for k, v in st.items()}
+        r_st = {k: next(flat) for k in keys}
         for k in nonzero:
             r_st[k][...] = st[k]
         states.append(r_st)
-    dead = [parallel.shared_empty((plan.NA, plan.NB), np.bool_) for _ in range(processes)]
-    for d in dead:
-        d[...] = False
+    dead = list(flat)
     with parallel.StealingRanges([(r[0], r[-1] + 1) for r in runs], max_ranges=max_runs) as ranges:
         info = {}
         tasks = [(_chunks_task, (plan, volume, mode, n, len(runs), ranges, states, dead[n], kw,
@@ -2037,8 +2042,8 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
         order = sorted(range(ranges.n_ranges), key=ranges.start)
     _note_workers(stats, info)
     stats["depth_runs"] = len(order)
-    for k, v in st.items():
-        v[...] = states[order[0]][k]
+    for k in st:  # the front run's state becomes the render's (no copy: 1.7 ms of the chest CT's RGBA)
+        st[k] = states[order[0]][k]
     for r in order[1:]:
         mode.merge_behind(st, states[r], consume=True)  # the runs' states are dropped right after
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
