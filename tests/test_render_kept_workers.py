@@ -120,6 +120,34 @@ def test_arrays_of_one_shared_file_start_as_zeros_on_pages_of_their_own_and_trav
     assert np.all(a == 2.0) and b.tolist() == [False, False, True, True, True, False, False] and not c.any()
 
 
+def test_the_parent_polls_for_a_reply_for_a_bounded_time_then_sleeps_on_it(monkeypatch):
+    import socket
+
+    a, b = socket.socketpair()
+    try:
+        t = time.perf_counter()
+        parallel._await_reply(a, 0.05)  # nothing comes: it gives up after its time
+        assert 0.05 <= time.perf_counter() - t < 2.0
+        b.sendall(b"x")
+        t = time.perf_counter()
+        parallel._await_reply(a, 30.0)  # data waiting: at once
+        assert time.perf_counter() - t < 2.0
+        b.close()
+        a.recv(1)
+        t = time.perf_counter()
+        parallel._await_reply(a, 30.0)  # a closed end reads as ready too
+        assert time.perf_counter() - t < 2.0
+    finally:
+        a.close()
+        b.close()
+    ctx = wt.Holder([2.0])
+    for poll_s in (0.0, 0.5):  # off, and longer than the task
+        monkeypatch.setattr(parallel, "REPLY_POLL_S", poll_s)
+        assert parallel.run_tasks([(wt.sum_of_context, (ctx, 1.0)), (wt.sum_of_context, (ctx, 3.0))],
+                                  context=ctx) == [2.0, 6.0]
+    assert parallel.kept_workers()["tasks_served"] == 2
+
+
 def test_work_queues_and_stealing_ranges_travel_to_kept_workers():
     ctx = wt.Holder([0])
     parallel.run_tasks([(wt.identity, (0,)), (wt.identity, (1,))], context=ctx)

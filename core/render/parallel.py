@@ -689,8 +689,8 @@ def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs i
         if msg is None:
             return
         data, fds = msg
+        fn = args = reply = None
         try:
-            fn = args = None
             try:
                 cpu0 = time.process_time()
                 fn, args = _TaskUnpickler(io.BytesIO(data), context, fds).load()
@@ -699,14 +699,18 @@ def _serve(sock, context, parent_pid: int) -> None:  # pragma: no cover - runs i
                 value = None
             except BaseException as exc:  # noqa: BLE001 - every failure goes to the parent, which raises it
                 reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
-            fn = args = None  # the task's shared arrays go before the next one comes
             payload = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as exc:  # noqa: BLE001 - e.g. a value that does not pickle
             payload = pickle.dumps(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+        try:
+            _send_message(sock, payload)
         finally:
+            # the task's shared arrays and descriptors go once the reply is on its way, before the next
+            # task comes (unmapping them took 0.3-0.5 ms of a two-process chest CT render while its
+            # parent waited for the reply)
+            fn = args = reply = None
             for fd in fds:
                 os.close(fd)
-        _send_message(sock, payload)
 
 
 class _KeptWorkers:
@@ -898,7 +902,25 @@ def _workers_for(context, n: int, key, arrays):
     return kept, True
 
 
+#: a process done with its own task polls a worker's socket for up to this long before it sleeps
+#: on it: on the bench machine a process woke 1-2 ms after the reply it slept on had been sent (an
+#: idle virtual CPU is slow to wake), while the other process's last slab ends 3 ms after its own
+#: in the median of a two-process chest CT composite (0 disables)
+REPLY_POLL_S = 0.01
+
+
+def _await_reply(sock, seconds: float) -> None:
+    """Return once ``sock`` has data (or is closed), or after ``seconds`` of polling."""
+    end = time.perf_counter() + seconds
+    while True:
+        ready, _, _ = select.select([sock], [], [], 0)
+        if ready or time.perf_counter() >= end:
+            return
+
+
 def _collect_reply(pid: int, sock):
+    if REPLY_POLL_S > 0:
+        _await_reply(sock, REPLY_POLL_S)
     msg = _recv_message(sock, with_fds=False)
     if msg is not None:
         return _reply_value(msg[0], pid, None)
