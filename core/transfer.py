@@ -81,6 +81,9 @@ PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
 #: Values (HU or scanner units) a control point may have.
 _VALUE_LIMIT = 1.0e6
+#: A control point closer than this (value units) to the one before it takes that one's value: a jump.
+#: (Points a subnormal number apart overflowed the slopes of their piece: NaN pre-integrated colours.)
+VALUE_RESOLUTION = 1.0e-9
 _MAX_TEXT = 2000
 
 
@@ -126,7 +129,8 @@ def _piecewise_linear(x, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
     x0 = xp[idx]
     x1 = xp[idx + 1]
     width = x1 - x0
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # a segment a subnormal number wide overflows the division beyond it: inf, clipped to 1 below
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t = np.where(width > 0, (x - x0) / np.where(width > 0, width, 1.0), 1.0)
     t = np.clip(t, 0.0, 1.0)
     below = x < xp[0]  # constant before the first point, even when a jump sits there
@@ -209,6 +213,9 @@ def _validate_points(points, *, kind: str, columns: Sequence[str], ranges: Seque
     if problems:
         more = f" (and {len(problems) - 5} more)" if len(problems) > 5 else ""
         raise ValidationError("; ".join(problems[:5]) + more)
+    for i in range(1, len(rows)):
+        if out[i, 0] - out[i - 1, 0] < VALUE_RESOLUTION:
+            out[i, 0] = out[i - 1, 0]
     out.flags.writeable = False
     return out
 
@@ -267,7 +274,8 @@ class TransferFunction1D:
     ----------
     color_points : (n, 4) rows ``[value, r, g, b]``, n >= 2, colours in [0, 1].
     opacity_points : (n, 2) rows ``[value, alpha_per_mm]``, n >= 2, alpha in [0, 1]
-        per :data:`REFERENCE_LENGTH_MM`.
+        per :data:`REFERENCE_LENGTH_MM`.  (In every list of points, a value closer than
+        :data:`VALUE_RESOLUTION` to the one before takes that one: a jump.)
     gradient_opacity_points : (n, 2) rows ``[gradient_magnitude, factor]``
         (value units per mm, factor in [0, 1]); empty means no modulation.
     shading : :class:`Shading`

@@ -131,7 +131,8 @@ class TrianglePrimitive:
         hu = np.asarray(hu, dtype=np.float64)
         grad = np.asarray(grad, dtype=np.float64)
         half = 0.5 * self.width_hu * np.clip(grad, 0.0, None) / self.grad_top
-        with np.errstate(divide="ignore", invalid="ignore"):
+        # a subnormal half-width (a gradient next to zero) overflows the division: -inf, clipped to 0 below
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             tent = np.where(half > 0, 1.0 - np.abs(hu - self.center_hu) / np.where(half > 0, half, 1.0), 0.0)
         inside = (grad >= self.grad_min) & (grad <= self.grad_top)
         return self.alpha * np.clip(tent, 0.0, 1.0) * inside

@@ -15,6 +15,7 @@ from voxel_voyage.core.transfer import (
     ALPHA_MAX,
     RENDER_MODES,
     TAU_MAX_PER_MM,
+    VALUE_RESOLUTION,
     Shading,
     TransferFunction1D,
     extinction_from_alpha,
@@ -313,6 +314,33 @@ def test_load_preset_unknown_name_suggests():
 points = st.lists(st.tuples(st.floats(-3000, 3000), st.floats(0, 1)), min_size=2, max_size=8)
 
 
+def test_points_closer_than_the_value_resolution_make_a_jump():
+    # found by hypothesis: a jump at 0 HU, then a point 2.2e-311 HU further (the division overflowed)
+    tf = ramp(opacity_points=[[0.0, 0.0], [0.0, 1.0], [2.225073858507e-311, 0.5], [5e-10, 0.25], [1.0, 0.0]])
+    np.testing.assert_array_equal(tf.opacity_points[:, 0], [0.0, 0.0, 0.0, 0.0, 1.0])
+    _, a = tf.sample(np.array([-1.0, 0.0, 0.5, 1.0, 3000.0]))
+    np.testing.assert_allclose(a, [0.0, 0.25, 0.125, 0.0, 0.0])
+    two = ramp(opacity_points=[[0.0, 0.0], [2 * VALUE_RESOLUTION, 1.0]])  # far enough apart: kept
+    assert two.opacity_points[1, 0] == 2 * VALUE_RESOLUTION
+
+
+def test_piecewise_linear_over_a_piece_of_subnormal_width_does_not_overflow():
+    from voxel_voyage.core.transfer import _piecewise_linear
+
+    xp = np.array([0.0, 0.0, 2.225073858507e-311])
+    np.testing.assert_array_equal(_piecewise_linear(np.array([-1.0, 0.0, 1.0]), xp, np.array([0.0, 1.0, 0.5])),
+                                  [0.0, 1.0, 0.5])
+
+
+def test_preintegration_of_points_a_subnormal_distance_apart_is_finite():
+    from voxel_voyage.core.preintegration import preintegrate
+
+    tf = ramp(opacity_points=[[0.0, 0.0], [2.2e-311, 0.9], [100.0, 1.0]])
+    tab = preintegrate(tf, hu_min=-1000, hu_max=3000, size=64, step_mm=0.5)
+    assert np.all(np.isfinite(tab.color)) and np.all(np.isfinite(tab.alpha))
+    assert 0.0 <= tab.alpha.min() and tab.alpha.max() <= 1.0
+
+
 @settings(max_examples=80, deadline=None)
 @given(pts=points, hu=st.lists(st.floats(-5000, 5000), min_size=1, max_size=20))
 def test_sample_stays_in_range_and_matches_interp(pts, hu):
@@ -320,6 +348,7 @@ def test_sample_stays_in_range_and_matches_interp(pts, hu):
     tf = ramp(opacity_points=[list(p) for p in pts])
     _, a = tf.sample(np.asarray(hu))
     assert np.all((a >= 0) & (a <= 1))
-    xs = np.array([p[0] for p in pts])
+    xs = tf.opacity_points[:, 0]  # as given, but for values closer than VALUE_RESOLUTION (a jump)
+    np.testing.assert_allclose(xs, [p[0] for p in pts], rtol=0, atol=VALUE_RESOLUTION)
     if np.all(np.diff(xs) > 0):
-        np.testing.assert_allclose(a, np.interp(hu, xs, [p[1] for p in pts]), atol=1e-6)
+        np.testing.assert_allclose(a, np.interp(hu, xs, tf.opacity_points[:, 1]), atol=1e-6)

@@ -29,6 +29,12 @@ def test_box_soft_edges():
     np.testing.assert_allclose(box.opacity(np.array([0, 10, 20, 50, 90, 100]), 5.0), [0, 0.5, 1, 1, 0.5, 0])
 
 
+def test_triangle_at_a_subnormal_gradient_is_its_apex_only_without_overflow():
+    tri = TrianglePrimitive(center_hu=100, width_hu=50, grad_top=100, color=(1, 1, 1), alpha=0.8)
+    a = tri.opacity(np.array([101.0, 100.0, 100.0]), np.array([1e-310, 1e-310, 0.0]))
+    np.testing.assert_array_equal(a, [0.0, 0.8, 0.0])
+
+
 def test_triangle_widens_with_gradient():
     tri = TrianglePrimitive(center_hu=-480, width_hu=400, grad_top=100, color=(1, 0.8, 0.6), alpha=0.9)
     assert ArchPrimitive is TrianglePrimitive
