@@ -379,7 +379,7 @@ def _left_colour(tf: TransferFunction1D, v) -> np.ndarray:
     idx = np.clip(np.searchsorted(xp, v, side="left") - 1, 0, len(xp) - 2)
     x0, x1 = xp[idx], xp[idx + 1]
     width = x1 - x0
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # overflow: inf, clipped to 1
         t = np.where(width > 0, (v - x0) / np.where(width > 0, width, 1.0), 1.0)
     t = np.clip(t, 0.0, 1.0)[..., None]
     out = cp[idx, 1:4] + (cp[idx + 1, 1:4] - cp[idx, 1:4]) * t
