@@ -44,10 +44,10 @@ import weakref
 
 import numpy as np
 
-__all__ = ["fork_available", "choose_processes", "shared_empty", "shared_empties", "run_forked", "run_tasks", "WorkQueue",
-           "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
+__all__ = ["fork_available", "choose_processes", "shared_empty", "shared_empties", "run_forked", "run_tasks",
+           "WorkQueue", "StealingRanges", "SharedFd", "WorkerError", "NotPortable", "kept_workers", "invalidate_workers",
            "shutdown_workers", "renew_lock_in_children", "AUTO_MAX_PROCESSES", "AUTO_MIN_SAMPLES", "KEEP_WORKERS",
-           "KEEP_WORKERS_IN_BLENDER",
+           "KEEP_WORKERS_IN_BLENDER", "REPLY_POLL_S",
            "PORTABLE_MAX_ARRAY_MB"]
 
 #: most worker processes chosen automatically (each band repeats the per-plane work that does not
