@@ -1882,12 +1882,7 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     brick, ms, starts, ends, S_uvp = _split_setup(plan, mode, stats, kw)
     order = _slab_order(plan, mode, S_uvp, ms, starts, ends, brick)
     # every worker's state is shared, so that each can skip by the others' partial maxima as well
-    keys = list(st)
-    flat = iter(parallel.shared_empties([(st[k].shape, st[k].dtype) for _ in range(processes) for k in keys]))
-    states = [{k: next(flat) for k in keys} for _ in range(processes)]
-    for w_st in states:
-        for k, v in st.items():
-            w_st[k][...] = v
+    states, _ = _shared_states(st, processes)
     with parallel.WorkQueue(order) as queue:
         info = {}
         tasks = [(_split_task, (plan, volume, mode, states, n, queue, kw, progress if n == 0 else None))
@@ -1899,6 +1894,21 @@ def _run_depth_split(plan, volume, mode, st, stats, kw, *, progress, processes: 
     for w_st in states[1:]:
         mode.combine(st, w_st)
     _merge_worker_stats(stats, [(res, None) for res in results], (plan.NA, plan.NB))
+
+
+def _shared_states(st, n: int, *, extra=()):
+    """``(states, extras)``: ``n`` copies of the mode state ``st`` and, beside them, zeroed arrays of
+    the ``(shape, dtype)`` pairs ``extra``, all in one memory file (:func:`.parallel.shared_empties`).
+    Fresh pages read as zeros and take no memory until written, so ``st`` is copied only where it is
+    not all zeros."""
+    keys = list(st)
+    flat = iter(parallel.shared_empties([(st[k].shape, st[k].dtype) for _ in range(n) for k in keys] + list(extra)))
+    states = [{k: next(flat) for k in keys} for _ in range(n)]
+    for k in keys:
+        if np.any(st[k]):
+            for s_k in states:
+                s_k[k][...] = st[k]
+    return states, list(flat)
 
 
 def _split_task(plan, volume, mode, states, n: int, queue, kw, progress=None):
@@ -2018,21 +2028,8 @@ def _run_depth_chunks(plan, volume, mode, st, stats, kw, *, progress, processes:
     runs = _depth_chunks(plan, S_uvp, ms, starts, ends, brick, processes)
     n_slabs = int(starts.size)
     max_runs = len(runs) + processes * max(1, int(math.ceil(math.log2(n_slabs + 1))))
-    # fresh shared mappings read as zeros (and take no memory until written): copy the initial state
-    # only where it is not all zeros
-    nonzero = [k for k, v in st.items() if np.any(v)]
-    keys = list(st)
-    # one memory file for every run's state and every worker's ray mask (see shared_empties); the ray
-    # masks start as zeros (False) too
-    flat = iter(parallel.shared_empties([(st[k].shape, st[k].dtype) for _ in range(max_runs) for k in keys]
-                                        + [((plan.NA, plan.NB), np.bool_)] * processes))
-    states = []
-    for _ in range(max_runs):
-        r_st = {k: next(flat) for k in keys}
-        for k in nonzero:
-            r_st[k][...] = st[k]
-        states.append(r_st)
-    dead = list(flat)
+    # every run's state, and every worker's ray mask (all False to start with)
+    states, dead = _shared_states(st, max_runs, extra=[((plan.NA, plan.NB), np.bool_)] * processes)
     with parallel.StealingRanges([(r[0], r[-1] + 1) for r in runs], max_ranges=max_runs) as ranges:
         info = {}
         tasks = [(_chunks_task, (plan, volume, mode, n, len(runs), ranges, states, dead[n], kw,
